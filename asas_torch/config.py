@@ -1,0 +1,311 @@
+"""Typed configuration: YAML files in ``configs/`` loaded into dataclasses.
+
+Every section is a dataclass whose defaults are the thesis's finalised choices
+(or, where SPEC.md says so, the choice that measured best on real Mars cells).
+Loading is strict: an unknown key or a value of the wrong type raises
+:class:`ConfigError` naming the key and the file. Any field can be overridden
+from the command line with ``--set section.field=value`` (the value is parsed
+as YAML, so ``--set descriptor.scales=[1,2,4,6]`` works).
+
+Sections are registered in :data:`SECTIONS`; each subsystem owns its own
+dataclass here so that one file tells a reader every knob the system has.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal, Union, get_args, get_origin, get_type_hints
+
+import yaml
+
+__all__ = [
+    "ConfigError",
+    "PreprocessConfig",
+    "DescriptorConfig",
+    "ClassifierConfig",
+    "ITRule",
+    "TrafficConfig",
+    "PipelineConfig",
+    "Config",
+    "from_dict",
+    "to_dict",
+    "load_config",
+    "apply_overrides",
+]
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing, unknown or of the wrong type."""
+
+
+# --------------------------------------------------------------------------
+# Sections
+# --------------------------------------------------------------------------
+
+
+@dataclass
+class PreprocessConfig:
+    """Image preprocessing (thesis 3.1.1, SPEC.md section 1)."""
+
+    #: Share of each image's upper part that is discarded (far field).
+    far_field_fraction: float = 0.4
+    #: Side of the square grid cells in pixels (50 for 500x500 JPL frames).
+    cell_size: int = 50
+    #: Intensity normalisation: "image" scales each whole image (or, for
+    #: pre-cut cells, each source image named by a manifest) so its mean equals
+    #: the library's reference mean; "none" leaves intensities as read.
+    intensity_normalization: Literal["image", "none"] = "image"
+
+
+@dataclass
+class DescriptorConfig:
+    """Texture descriptor parameters (thesis 3.2); every tuned one is a field."""
+
+    name: Literal["hog", "gist", "textons"] = "hog"
+    scales: list[float] = field(default_factory=lambda: [1.0, 2.0, 4.0, 6.0])
+    n_orientations: int = 8
+    #: Rotational invariance for HOG and GIST: none / local / global.
+    ri: Literal["none", "local", "global"] = "local"
+    #: HOG histogram normalisation over the 32 bins.
+    normalize: Literal["none", "l1", "l2"] = "none"
+    #: HOG resize factor per scale: "1/sigma" (3.4.2) or "0.5/sigma" (3.2.2).
+    resize: Literal["1/sigma", "0.5/sigma"] = "1/sigma"
+    #: GIST Gabor wavelength: a fixed number of pixels or a multiple of sigma.
+    wavelength: Literal["4", "8", "16", "2sigma", "4sigma"] = "2sigma"
+    #: GIST Gabor window, in multiples of sigma (thesis: about 6 sigma).
+    window: float = 6.0
+    #: MR8 texton dictionary.
+    n_textons: int = 32
+    textons_pixels_per_cell: int = 100
+    textons_scales: list[float] = field(default_factory=lambda: [1.0, 2.0, 4.0])
+    seed: int = 0
+    #: "cell": filter every cell on its own; "dense": filter whole images once
+    #: and pool per cell. Library and queries must use the same mode.
+    mode: Literal["cell", "dense"] = "cell"
+    #: Cells per batch on the hot path (bounds memory at any archive size).
+    chunk_size: int = 2048
+
+
+@dataclass
+class ITRule:
+    """Intensity thresholding rule: predicted ``source`` brighter than the
+    threshold becomes ``target`` (thesis 3.3.1.1)."""
+
+    source: str = "gravel"
+    target: str = "bedrock"
+    #: Fixed threshold in mean cell intensity (0..1); None means "learn it".
+    threshold: float | None = None
+
+
+@dataclass
+class ClassifierConfig:
+    """Nearest-neighbour classification (thesis 3.3)."""
+
+    k: int = 25
+    #: "fixed" uses each rule's threshold; "adaptive" learns thresholds from
+    #: the library and re-learns them when it changes; "none" disables IT.
+    intensity_thresholding: Literal["none", "fixed", "adaptive"] = "adaptive"
+    it_rules: list[ITRule] = field(default_factory=lambda: [ITRule()])
+    classes: list[str] = field(default_factory=lambda: ["sand", "bedrock", "gravel"])
+    #: Query rows per cdist/topk chunk (bounds memory).
+    chunk_size: int = 8192
+    #: Per-class capacity of the exteroceptive FIFO library (0 = unbounded).
+    fifo_capacity: int = 0
+
+
+@dataclass
+class TrafficConfig:
+    """Online trafficability model (thesis chapter 4, SPEC.md section 2)."""
+
+    terrains: list[str] = field(default_factory=lambda: ["bedrock", "gravel", "sand"])
+    queue_size: int = 20
+    high_slip_detection: bool = False
+    #: "skip" drops samples with negative pitch; "abs" folds them.
+    negative_pitch: Literal["skip", "abs"] = "skip"
+
+
+@dataclass
+class PipelineConfig:
+    """The whole rover step (SPEC.md section 3)."""
+
+    #: Side of the big grid in sub-cells (the thesis GUI's 3x3 view).
+    big_grid: int = 3
+    #: Confidence under which a big cell is "unknown".
+    unknown_threshold: float = 0.5
+
+
+@dataclass
+class Config:
+    """The whole configuration."""
+
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    descriptor: DescriptorConfig = field(default_factory=DescriptorConfig)
+    classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
+    traffic: TrafficConfig = field(default_factory=TrafficConfig)
+    pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    seed: int = 0
+
+
+# --------------------------------------------------------------------------
+# Strict conversion between dicts and dataclasses
+# --------------------------------------------------------------------------
+
+
+def _type_name(tp: Any) -> str:
+    if get_origin(tp) is Literal:
+        return "one of " + ", ".join(repr(a) for a in get_args(tp))
+    return getattr(tp, "__name__", None) or str(tp).replace("typing.", "")
+
+
+def _convert(value: Any, tp: Any, where: str) -> Any:
+    """Check ``value`` against the annotation ``tp``; return it converted."""
+    origin = get_origin(tp)
+    if tp is Any:
+        return value
+    if origin is Literal:
+        allowed = get_args(tp)
+        # YAML reads `4` as an int; Literal["4"] accepts it as the string.
+        if value not in allowed and str(value) in allowed:
+            value = str(value)
+        if value not in allowed:
+            raise ConfigError(f"{where}: {value!r} is not allowed; expected {_type_name(tp)}")
+        return value
+    if origin in (Union, types.UnionType):
+        args = get_args(tp)
+        if value is None and type(None) in args:
+            return None
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _convert(value, arg, where)
+            except ConfigError as exc:
+                errors.append(str(exc))
+        raise ConfigError(errors[0] if len(errors) == 1 else f"{where}: {value!r} matches none of {tp}")
+    if origin in (list, tuple):
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {type(value).__name__} {value!r}")
+        (item_tp, *_) = get_args(tp) or (Any,)
+        return [_convert(v, item_tp, f"{where}[{i}]") for i, v in enumerate(value)]
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping, got {type(value).__name__}")
+        _, val_tp = get_args(tp) or (Any, Any)
+        return {k: _convert(v, val_tp, f"{where}.{k}") for k, v in value.items()}
+    if dataclasses.is_dataclass(tp):
+        if isinstance(value, tp):
+            return value
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping for {tp.__name__}, got {type(value).__name__}")
+        return _from_dict(tp, value, where)
+    if tp is bool:
+        if not isinstance(value, bool):
+            raise ConfigError(f"{where}: expected true/false, got {value!r}")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ConfigError(f"{where}: expected an integer, got {value!r}")
+        return value
+    if tp is float:
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{where}: expected a number, got {value!r}")
+        return float(value)
+    if tp is str:
+        if not isinstance(value, str):
+            raise ConfigError(f"{where}: expected a string, got {value!r}")
+        return value
+    if isinstance(tp, type) and not isinstance(value, tp):
+        raise ConfigError(f"{where}: expected {_type_name(tp)}, got {value!r}")
+    return value
+
+
+def _from_dict(cls: type, data: dict, where: str) -> Any:
+    hints = get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        keys = ", ".join(f"{where}.{k}" if where else k for k in unknown)
+        raise ConfigError(f"{keys}: unknown key; allowed here: {', '.join(sorted(names))}")
+    kwargs = {}
+    for name, value in data.items():
+        key = f"{where}.{name}" if where else name
+        kwargs[name] = _convert(value, hints[name], key)
+    return cls(**kwargs)
+
+
+def from_dict(cls: type, data: dict | None, source: str = "<dict>") -> Any:
+    """Build the dataclass ``cls`` from ``data``, strictly.
+
+    Raises:
+        ConfigError: naming ``source`` (a file name) and the offending key.
+    """
+    data = data or {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{source}: the top level must be a mapping, got {type(data).__name__}")
+    try:
+        return _from_dict(cls, data, "")
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {str(exc).lstrip(': ')}") from None
+
+
+def to_dict(obj: Any) -> dict:
+    """The plain-dict (YAML/JSON-ready) form of a config dataclass."""
+    return dataclasses.asdict(obj)
+
+
+def _set_path(data: dict, dotted: str, value: Any) -> None:
+    parts = dotted.split(".")
+    node = data
+    for part in parts[:-1]:
+        nxt = node.setdefault(part, {})
+        if not isinstance(nxt, dict):
+            raise ConfigError(f"--set {dotted}: {part!r} is not a section")
+        node = nxt
+    node[parts[-1]] = value
+
+
+def apply_overrides(data: dict, overrides: typing.Iterable[str]) -> dict:
+    """Apply ``key.path=value`` strings (values parsed as YAML) to ``data``."""
+    for item in overrides or ():
+        if "=" not in item:
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE, e.g. descriptor.ri=local")
+        key, raw = item.split("=", 1)
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else raw
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"--set {key}: cannot parse {raw!r}: {exc}") from None
+        _set_path(data, key.strip(), value)
+    return data
+
+
+def load_yaml(path: str | Path) -> dict:
+    """Read a YAML mapping, with errors that name the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: the top level must be a mapping")
+    return data
+
+
+def load_config(
+    path: str | Path | None = None, overrides: typing.Iterable[str] = (), cls: type = Config
+) -> Any:
+    """Load ``path`` (YAML) into ``cls`` (default :class:`Config`), then apply
+    ``--set`` style overrides. With no path, the defaults plus overrides."""
+    data = load_yaml(path) if path is not None else {}
+    source = str(path) if path is not None else "<defaults>"
+    try:
+        apply_overrides(data, overrides)
+    except ConfigError as exc:
+        raise ConfigError(f"{source}: {exc}") from None
+    return from_dict(cls, data, source)
