@@ -1,0 +1,205 @@
+"""The rover step: a sand | gravel scene at known slopes -> terrain grid,
+big-grid majorities and risk levels from a hand-made trafficability model."""
+
+import numpy as np
+import pytest
+import torch
+
+from asas_torch.config import Config
+from asas_torch.data.synthetic import generate_split_scene
+from asas_torch.pipeline.slope import SlopeInputError
+from asas_torch.pipeline.step import FunctionClassifier, RoverStep, as_classifier, compose_risk_map, predict_risk, run_step
+
+CLASSES = ["sand", "bedrock", "gravel"]
+
+
+class HandModel:
+    """Risk by fixed thresholds per terrain (L2M, M2H), expected slip = slope/100."""
+
+    terrains = ("gravel", "sand")
+
+    def __init__(self, thresholds=None):
+        self.th = thresholds or {"sand": (10.0, 20.0), "gravel": (20.0, 30.0)}
+        self.calls = 0
+
+    def predict_many(self, terrains, slopes):
+        self.calls += 1
+        slopes = torch.as_tensor(slopes, dtype=torch.float64)
+        codes = []
+        for t, s in zip(terrains, slopes.tolist()):
+            l2m, m2h = self.th[t]
+            codes.append(2 if s >= m2h else 1 if s >= l2m else 0)
+        return {"expected_slip": slopes / 100, "risk_factor": slopes / 200, "risk_level": torch.tensor(codes)}
+
+
+def gradient_classifier(cells, intensities):
+    """Texture by mean gradient magnitude: gravel is rough, sand smooth."""
+    gy, gx = torch.gradient(cells[:, 0], dim=(1, 2))
+    energy = torch.hypot(gx, gy).mean(dim=(1, 2))
+    labels = torch.where(energy > 0.045, 2, 0)
+    conf = torch.clamp((energy - 0.045).abs() / 0.02, max=1.0)
+    return labels, conf
+
+
+H, W, S = 300, 400, 50  # far field 120 rows -> a 3 x 8 grid of 50-pixel cells
+
+
+def _slope_map():
+    smap = np.zeros((H, W))
+    for r in range(3):
+        rows = slice(120 + 50 * r, 170 + 50 * r)
+        smap[rows, : W // 2] = 5.0 + 6 * r  # sand: 5, 11, 17
+        smap[rows, W // 2 :] = 18.0 + 6 * r  # gravel: 18, 24, 30
+    return smap
+
+
+@pytest.fixture(scope="module")
+def scene():
+    image, mask = generate_split_scene("sand", "gravel", seed=3, height=H, width=W)
+    return image, mask
+
+
+@pytest.fixture(scope="module")
+def step(scene):
+    model = HandModel()
+    clf = FunctionClassifier(gradient_classifier, CLASSES)
+    result = run_step(scene[0], clf, model, slope_map=_slope_map(), config=Config(), name="split")
+    return result, model
+
+
+def test_terrain_grid(step):
+    risk = step[0].risk
+    assert risk.grid_shape == (3, 8)
+    expected = np.array([[0] * 4 + [2] * 4] * 3)
+    np.testing.assert_array_equal(risk.labels, expected)
+    assert risk.terrain_names()[0, 0] == "sand" and risk.terrain_names()[2, 7] == "gravel"
+    np.testing.assert_array_equal(risk.origins[1, 3], [170, 150])
+
+
+def test_slopes_and_risk_levels_per_cell(step):
+    risk = step[0].risk
+    np.testing.assert_allclose(risk.slopes[:, 0], [5, 11, 17])
+    np.testing.assert_allclose(risk.slopes[:, 7], [18, 24, 30])
+    levels = risk.risk_level
+    assert levels[:, 0].tolist() == ["low", "medium", "medium"]  # sand L2M 10, M2H 20
+    assert levels[:, 7].tolist() == ["low", "medium", "high"]  # gravel L2M 20, M2H 30
+    np.testing.assert_allclose(risk.expected_slip, risk.slopes / 100)
+
+
+def test_big_grid_majorities_and_risk(step):
+    result, model = step
+    risk = result.risk
+    # columns 0-1 | 2-4 | 5-7: the middle block is 2 sand + 1 gravel per row
+    np.testing.assert_array_equal(risk.big.col_bounds, [0, 2, 5, 8])
+    np.testing.assert_array_equal(risk.big.labels, [[0, 0, 2]] * 3)
+    np.testing.assert_allclose(risk.big.confidence, [[1, 2 / 3, 1]] * 3)
+    # big-cell slope = mean of its sub-cells: middle block (2 x sand + gravel) / 3
+    np.testing.assert_allclose(risk.big_slopes[:, 1], [(5 + 5 + 18) / 3, (11 + 11 + 24) / 3, (17 + 17 + 30) / 3])
+    assert risk.big_risk_level[:, 1].tolist() == ["low", "medium", "high"]  # sand at 9.3, 15.3, 21.3
+    assert risk.big_risk_level[:, 2].tolist() == ["low", "medium", "high"]
+    assert model.calls == 1  # one lookup for all sub-cells and big cells
+    # the spread behind the middle column: its 2 sand + 1 gravel sub-cells per row
+    np.testing.assert_allclose(risk.big_risk_share[0, 1], [1, 0, 0, 0])  # sand 5, gravel 18: low
+    np.testing.assert_allclose(risk.big_risk_share[2, 1], [0, 2 / 3, 1 / 3, 0])  # sand 17 medium, gravel 30 high
+    assert risk.big_worst_risk[:, 1].tolist() == ["low", "medium", "high"]
+    assert risk.big_worst_risk[:, 0].tolist() == ["low", "medium", "medium"]
+    recs = risk.records()
+    assert len(recs) == 24 and recs[4]["terrain"] == "gravel" and recs[4]["big_col"] == 1
+
+
+def test_rover_step_class_equals_function(scene, step):
+    rover = RoverStep(FunctionClassifier(gradient_classifier, CLASSES), HandModel())
+    again = rover(scene[0], slope_map=_slope_map(), name="split")
+    np.testing.assert_array_equal(again.risk.labels, step[0].risk.labels)
+    np.testing.assert_array_equal(again.risk.big_risk_level, step[0].risk.big_risk_level)
+
+
+def test_single_slope_and_unknown_threshold(scene):
+    cfg = Config()
+    cfg.pipeline.unknown_threshold = 0.7  # the 2/3 middle column becomes unknown
+    res = run_step(scene[0], FunctionClassifier(gradient_classifier, CLASSES), HandModel(), slope=12.0, config=cfg)
+    assert (res.risk.slopes == 12.0).all()
+    assert res.risk.big.labels[:, 1].tolist() == [-1, -1, -1]
+    assert res.risk.big_risk_level[:, 1].tolist() == ["no data"] * 3
+    assert res.risk.big_risk_level[:, 0].tolist() == ["medium"] * 3
+
+
+def test_image_and_slope_map_of_different_sizes(scene):
+    clf = FunctionClassifier(gradient_classifier, CLASSES)
+    with pytest.raises(SlopeInputError, match=r"slope map of frame_7: shape \(300, 399\) does not match the image's \(300, 400\)"):
+        run_step(scene[0], clf, HandModel(), slope_map=np.zeros((300, 399)), name="frame_7")
+
+
+def test_no_data_for_unknown_terrain_and_missing_slope():
+    model = HandModel()
+    out = predict_risk(model, ["sand", "bedrock", None, "gravel"], [12.0, 5.0, 5.0, float("nan")])
+    assert out["risk_level"].tolist() == ["medium", "no data", "no data", "no data"]
+    assert np.isnan(out["expected_slip"][1:]).all() and out["expected_slip"][0] == pytest.approx(0.12)
+
+
+def test_compose_cell_unknown_threshold():
+    cfg = Config().pipeline
+    cfg.cell_unknown_threshold = 0.5
+    labels = np.array([[0, 0], [2, 2]])
+    conf = np.array([[0.9, 0.4], [0.9, 0.9]])
+    risk = compose_risk_map(labels, conf, np.full((2, 2), 15.0), CLASSES, HandModel(), cfg)
+    assert risk.labels[0, 1] == -1 and risk.risk_level[0, 1] == "no data"
+    assert risk.risk_level[0, 0] == "medium" and risk.risk_level[1, 0] == "low"
+
+
+def _small_library(cfg):
+    """A library of pure synthetic texture cells, HOG descriptors (20 per class)."""
+    from asas_torch.classify.library import TerrainLibrary
+    from asas_torch.data.synthetic import render_class
+    from asas_torch.descriptors.registry import build_descriptor, describe
+
+    rng = np.random.default_rng(0)
+    cells, labels = [], []
+    for k, name in enumerate(CLASSES):
+        tex = np.clip(render_class(name, rng, 200, 250), 0, 1).astype(np.float32)
+        cells += [tex[r:r + 50, c:c + 50] for r in range(0, 200, 50) for c in range(0, 250, 50)]
+        labels += [k] * 20
+    cells = torch.from_numpy(np.stack(cells))[:, None]
+    d = describe(build_descriptor(cfg.descriptor), cells)
+    return TerrainLibrary(d, torch.tensor(labels), cells.mean(dim=(1, 2, 3)), CLASSES,
+                          descriptor_config=cfg.descriptor, reference_mean=float(cells.mean()))
+
+
+def test_real_library_classifies_the_split_scene(scene):
+    from asas_torch.pipeline.step import LibraryClassifier
+    from asas_torch.traffic import TrafficabilityModel
+
+    cfg = Config()
+    cfg.classifier.k = 5
+    lib = _small_library(cfg)
+    model = TrafficabilityModel()
+    for _ in range(5):  # hand-made: sand slips 30 % from 10 degrees on, gravel stays at 5 %
+        model.add_many(["sand"] * 40 + ["gravel"] * 40, list(np.arange(0, 40, 1.0)) * 2,
+                       [0.05] * 10 + [0.3] * 30 + [0.05] * 40)
+    # gravel: low wherever it has data (0..39); no data above 39 counts as high
+    assert model.thresholds("sand") == (10, 10) and model.thresholds("gravel") == (40, 40)
+    res = RoverStep(lib, model, cfg)(scene[0], slope_map=_slope_map())
+    expected = np.array([[0] * 4 + [2] * 4] * 3)
+    np.testing.assert_array_equal(res.risk.labels, expected)
+    np.testing.assert_array_equal(res.risk.big.labels, [[0, 0, 2]] * 3)
+    # sand at 5 / 11 / 17 degrees: low, high, high; gravel never above low
+    assert res.risk.risk_level[:, 0].tolist() == ["low", "high", "high"]
+    assert set(res.risk.risk_level[:, 4:].ravel()) == {"low"}
+    assert isinstance(as_classifier(lib), LibraryClassifier)
+
+
+def test_library_classifier_add_grows_the_fifo_library(scene):
+    from asas_torch.pipeline.step import LibraryClassifier
+
+    cfg = Config()
+    cfg.classifier.k = 5
+    lib = _small_library(cfg)
+    lib.set_capacity(20)  # FIFO: each class keeps its newest 20 cells
+    clf = LibraryClassifier(lib, cfg)
+    res = run_step(scene[0], clf, HandModel(), slope=5.0, config=cfg)
+    oldest_bedrock = lib.order[lib.labels == 1].min().item()
+    clf.add(res.cells.cells[:2], ["bedrock", "bedrock"])
+    assert len(lib) == 60 and lib.counts()["bedrock"] == 20
+    assert lib.order[lib.labels == 1].min().item() == oldest_bedrock + 2  # the two oldest were evicted
+    expected = LibraryClassifier(lib, cfg).describe(res.cells.cells[:2])
+    torch.testing.assert_close(lib.descriptors[-2:], expected)
