@@ -88,6 +88,15 @@ class DescriptorConfig:
     mode: Literal["cell", "dense"] = "cell"
     #: Cells per batch on the hot path (bounds memory at any archive size).
     chunk_size: int = 2048
+    #: HOG magnitude per scale: "mean" divides each scale's 8 bins by its
+    #: pixel count (resolution-independent); "sum" keeps the thesis's sums.
+    hog_magnitude: Literal["mean", "sum"] = "mean"
+    #: Convolution path for the filter banks: "auto" picks the fastest
+    #: measured path (GIST: separable Gabor rows/columns; MR8: FFT), or force
+    #: one ("separable" applies to GIST only).
+    conv: Literal["auto", "direct", "fft", "separable"] = "auto"
+    #: Lloyd iterations (at most) for the texton k-means.
+    kmeans_iters: int = 100
 
 
 @dataclass
@@ -115,6 +124,14 @@ class ClassifierConfig:
     chunk_size: int = 8192
     #: Per-class capacity of the exteroceptive FIFO library (0 = unbounded).
     fifo_capacity: int = 0
+    #: How adaptive IT thresholds are learned from the library: "loo" (the
+    #: threshold that maximises the library's own leave-one-scene-out
+    #: per-class average accuracy) or "youden" (best intensity separation of
+    #: the rule's two classes). See docs/classification.md.
+    adaptive_rule: Literal["loo", "youden"] = "loo"
+    #: Multi-class SVM (thesis future work) on standardised descriptors.
+    svm_kernel: Literal["rbf", "linear", "poly"] = "rbf"
+    svm_C: float = 1.0
 
 
 @dataclass
@@ -126,16 +143,47 @@ class TrafficConfig:
     high_slip_detection: bool = False
     #: "skip" drops samples with negative pitch; "abs" folds them.
     negative_pitch: Literal["skip", "abs"] = "skip"
+    #: A sample above this slip (fraction) counts towards the risk factor.
+    slip_threshold: float = 0.20
+    #: Risk level: medium if risk factor >= rf_medium or expected slip >= es_medium;
+    #: high if risk factor >= rf_high or expected slip > es_high (thesis 4.3.5).
+    rf_medium: float = 0.05
+    rf_high: float = 0.65
+    es_medium: float = 0.20
+    es_high: float = 0.50
+    #: A bin is reliable with at least this share of N samples (thesis: N/4).
+    reliable_fraction: float = 0.25
+    #: High-slip detection: Welch t-test level and the least rise of the mean.
+    hsd_alpha: float = 0.01
+    hsd_min_increase: float = 0.10
+    #: fsync the sample journal after every write (power-loss safe; slower).
+    journal_fsync: bool = True
 
 
 @dataclass
 class PipelineConfig:
-    """The whole rover step (SPEC.md section 3)."""
+    """The whole rover step (SPEC.md section 3, docs/pipeline.md)."""
 
-    #: Side of the big grid in sub-cells (the thesis GUI's 3x3 view).
+    #: Big cells per side of the big grid (the thesis GUI's 3x3 view); each
+    #: big cell holds a near-equal block of the grid's sub-cells.
     big_grid: int = 3
-    #: Confidence under which a big cell is "unknown".
+    #: Confidence (share of the majority class among its sub-cells) under
+    #: which a big cell is "unknown".
     unknown_threshold: float = 0.5
+    #: Classifier confidence under which a single sub-cell is "unknown"
+    #: (0 keeps every classified sub-cell).
+    cell_unknown_threshold: float = 0.0
+    #: How a per-pixel slope map becomes one slope per cell (and sub-cell
+    #: slopes one slope per big cell): the mean, or the steepest value.
+    slope_reduce: Literal["mean", "max"] = "mean"
+    #: Pinhole camera for slope from a depth map: focal length in pixels
+    #: (principal point at the image centre) ...
+    camera_focal_px: float = 600.0
+    #: ... and the optical axis's tilt below the horizon, in degrees.
+    camera_tilt_deg: float = 30.0
+    #: A drive-log row given by position joins the nearest place seen within
+    #: this distance (metres); farther is "never seen".
+    position_tolerance: float = 0.5
 
 
 @dataclass

@@ -18,6 +18,11 @@ from asas_torch import __version__
 COMMAND_MODULES = [
     "asas_torch.cli.demo",
     "asas_torch.cli.info",
+    "asas_torch.cli.traffic",
+    "asas_torch.cli.library",
+    "asas_torch.cli.evaluate",
+    "asas_torch.cli.classify",
+    "asas_torch.cli.drive",
 ]
 
 

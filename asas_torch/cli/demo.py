@@ -37,9 +37,12 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _steps():
     # Imported here so `asas --help` does not import torch.
+    from asas_torch.classify.demo_steps import build_library, classify_archive
     from asas_torch.data.demo_steps import make_archive
+    from asas_torch.pipeline.demo_steps import drive_and_report
+    from asas_torch.traffic.demo_steps import sled_test_replay
 
-    return [make_archive]
+    return [make_archive, build_library, classify_archive, sled_test_replay, drive_and_report]
 
 
 def run(args: argparse.Namespace) -> int:

@@ -1,0 +1,149 @@
+"""Rover drive logs as CSV: ``time, terrain, pitch, slip, sinkage, roughness``.
+
+Slip is a fraction (0.25 = 25 %), pitch in degrees, sinkage and roughness in
+millimetres. A bad row is reported with its line number and skipped; the good
+rows are kept (SPEC.md section 2: batch jobs warn, skip and go on).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["COLUMNS", "LogError", "DriveLog", "read_log", "write_log"]
+
+COLUMNS = ("time", "terrain", "pitch", "slip", "sinkage", "roughness")
+_REQUIRED = ("terrain", "pitch", "slip")
+
+
+class LogError(ValueError):
+    """A log file cannot be read at all (missing file or columns)."""
+
+
+@dataclass
+class DriveLog:
+    """The good rows of a log, as columns, plus the rejected rows."""
+
+    time: np.ndarray
+    terrain: np.ndarray
+    pitch: np.ndarray
+    slip: np.ndarray
+    sinkage: np.ndarray
+    roughness: np.ndarray
+    #: ``"FILE:LINE: field: problem"`` for each skipped row.
+    errors: list[str] = field(default_factory=list)
+    #: The source line number of each good row.
+    lines: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return int(self.pitch.size)
+
+    def columns(self) -> dict[str, np.ndarray]:
+        return {c: getattr(self, c) for c in COLUMNS}
+
+
+def _number(row: dict, name: str, default: float | None) -> float:
+    raw = (row.get(name) or "").strip()
+    if raw == "":
+        if default is None:
+            raise ValueError(f"{name}: missing")
+        return default
+    try:
+        value = float(raw)
+    except ValueError:
+        raise ValueError(f"{name}: {raw!r} is not a number") from None
+    if not math.isfinite(value):
+        raise ValueError(f"{name}: must be finite, got {raw!r}")
+    return value
+
+
+def read_log(path: str | Path, terrains: list[str] | None = None) -> DriveLog:
+    """Read a drive log, checking every row.
+
+    Args:
+        path: the CSV file (header row with at least terrain, pitch, slip).
+        terrains: if given, a row with another terrain is rejected.
+
+    Returns:
+        :class:`DriveLog` of the good rows; ``errors`` lists the others with
+        their line numbers.
+
+    Raises:
+        FileNotFoundError, LogError: when the file or its header is unusable.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: log file not found")
+    rows: dict[str, list] = {c: [] for c in COLUMNS}
+    lines: list[int] = []
+    errors: list[str] = []
+    with open(path, newline="") as fh:
+        reader = csv.DictReader(fh)
+        header = [h.strip() for h in (reader.fieldnames or [])]
+        missing = [c for c in _REQUIRED if c not in header]
+        if missing:
+            raise LogError(f"{path}: missing column(s) {', '.join(missing)}; expected {', '.join(COLUMNS)}")
+        reader.fieldnames = header
+        for i, row in enumerate(reader):
+            lineno = reader.line_num
+            try:
+                terrain = (row.get("terrain") or "").strip()
+                if not terrain:
+                    raise ValueError("terrain: missing")
+                if terrains is not None and terrain not in terrains:
+                    raise ValueError(f"terrain: {terrain!r} is not known; known: {', '.join(terrains)}")
+                t = _number(row, "time", float(i))
+                pitch = _number(row, "pitch", None)
+                slip = _number(row, "slip", None)
+                if not -1.0 <= slip <= 1.0:
+                    raise ValueError(f"slip: {slip!r} is outside -1..1 (a fraction: 0.25 = 25%)")
+                sink = _number(row, "sinkage", 0.0)
+                if sink < 0:
+                    raise ValueError(f"sinkage: must be >= 0, got {sink!r}")
+                rough = _number(row, "roughness", 0.0)
+                if rough < 0:
+                    raise ValueError(f"roughness: must be >= 0, got {rough!r}")
+            except ValueError as exc:
+                errors.append(f"{path}:{lineno}: {exc}")
+                continue
+            for key, value in zip(COLUMNS, (t, terrain, pitch, slip, sink, rough)):
+                rows[key].append(value)
+            lines.append(lineno)
+    return DriveLog(
+        time=np.asarray(rows["time"], dtype=np.float64),
+        terrain=np.asarray(rows["terrain"], dtype=object),
+        pitch=np.asarray(rows["pitch"], dtype=np.float64),
+        slip=np.asarray(rows["slip"], dtype=np.float64),
+        sinkage=np.asarray(rows["sinkage"], dtype=np.float64),
+        roughness=np.asarray(rows["roughness"], dtype=np.float64),
+        errors=errors,
+        lines=np.asarray(lines, dtype=np.int64),
+    )
+
+
+def write_log(path: str | Path, columns: dict) -> Path:
+    """Write ``columns`` (``time, terrain, pitch, slip, sinkage, roughness``)
+    as a CSV log (numbers in their shortest exact form, so reading the log
+    back gives the very same samples)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    n = len(columns["pitch"])
+    with open(path, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(COLUMNS)
+        for i in range(n):
+            w.writerow(
+                [
+                    repr(float(columns["time"][i])) if "time" in columns else i,
+                    columns["terrain"][i],
+                    repr(float(columns["pitch"][i])),
+                    repr(float(columns["slip"][i])),
+                    repr(float(columns["sinkage"][i])) if "sinkage" in columns else 0,
+                    repr(float(columns["roughness"][i])) if "roughness" in columns else 0,
+                ]
+            )
+    return path
