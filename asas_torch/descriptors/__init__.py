@@ -1,0 +1,43 @@
+"""Texture descriptors as batched, fixed filter banks: HOG, GIST, MR8 Textons.
+
+Every descriptor maps ``(B, 1, h, w)`` float32 cells in [0, 1] to ``(B, 32)``
+(in general ``(B, out_dim)``) and exists as a function and an ``nn.Module``:
+
+>>> import torch
+>>> from asas_torch.descriptors import HOG, GIST, Textons, build_descriptor
+>>> HOG(ri="local")(torch.rand(2, 1, 50, 50)).shape
+torch.Size([2, 32])
+
+Build them from a config with :func:`build_descriptor`; stream large sets of
+cells with :func:`describe`. See ``docs/descriptors.md``.
+"""
+
+from ._base import Descriptor
+from ._checks import DescriptorInputError, NotFittedError
+from .dense import tile_cells
+from .gist import GIST, gist
+from .hog import HOG, hog
+from .registry import DESCRIPTORS, build_descriptor, describe, register_descriptor
+from .rotation import rotate_invariant
+from .textons import MR8, TextonDictionary, Textons, mr8_responses, texton_histogram
+
+__all__ = [
+    "Descriptor",
+    "DescriptorInputError",
+    "NotFittedError",
+    "HOG",
+    "hog",
+    "GIST",
+    "gist",
+    "Textons",
+    "TextonDictionary",
+    "MR8",
+    "mr8_responses",
+    "texton_histogram",
+    "rotate_invariant",
+    "tile_cells",
+    "DESCRIPTORS",
+    "build_descriptor",
+    "describe",
+    "register_descriptor",
+]

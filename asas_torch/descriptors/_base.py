@@ -1,0 +1,77 @@
+"""The common shape of every descriptor module."""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from ._checks import check_cells, check_option
+
+__all__ = ["Descriptor", "MODES"]
+
+MODES = ("cell", "dense")
+
+
+class Descriptor(nn.Module):
+    """Base class: ``(B, 1, h, w)`` cells -> ``(B, out_dim)`` descriptors.
+
+    Subclasses set ``name``, ``out_dim``, ``min_size`` and implement
+    ``_describe(cells)`` and the ``config`` property. ``fit`` is a no-op
+    returning ``self`` unless the descriptor learns something (Textons).
+    """
+
+    name = "descriptor"
+
+    def __init__(self, mode: str = "cell"):
+        super().__init__()
+        check_option("mode", mode, MODES)
+        self.mode = mode
+
+    @property
+    def min_size(self) -> int:  # the largest filter support
+        return 1
+
+    @property
+    def is_fitted(self) -> bool:
+        return True
+
+    def fit(self, cells: torch.Tensor) -> "Descriptor":
+        """Nothing to learn; returns ``self``."""
+        return self
+
+    def forward(self, cells: torch.Tensor) -> torch.Tensor:
+        cells = check_cells(cells, self.min_size, type(self).__name__)
+        if cells.shape[0] == 0:
+            return cells.new_zeros((0, self.out_dim))
+        return self._describe(cells)
+
+    def describe_image(self, images: torch.Tensor, cell_size: int) -> torch.Tensor:
+        """Descriptors of every full cell of whole images.
+
+        With ``mode == "cell"`` the images are tiled and each cell filtered on
+        its own (the same numbers as :meth:`forward` on pre-cut cells); with
+        ``mode == "dense"`` (GIST, Textons) each image is filtered once and the
+        responses pooled per cell. Partial cells at the right/bottom are dropped.
+
+        Args:
+            images: ``(N, 1, H, W)`` float images.
+            cell_size: side of the square cells in pixels.
+
+        Returns:
+            ``(N, H // cell_size, W // cell_size, out_dim)``.
+        """
+        from .dense import tile_cells
+
+        if isinstance(cell_size, bool) or not isinstance(cell_size, int) or cell_size < 1:
+            raise ValueError(f"cell_size: expected a positive integer, got {cell_size!r}")
+        images = check_cells(images, max(cell_size, self.min_size), f"{type(self).__name__}.describe_image")
+        if self.mode == "dense" and hasattr(self, "_describe_dense"):
+            return self._describe_dense(images, cell_size)
+        cells, (rows, cols) = tile_cells(images, cell_size)
+        return self(cells).reshape(images.shape[0], rows, cols, self.out_dim)
+
+    def extra_repr(self) -> str:
+        return ", ".join(f"{k}={v!r}" for k, v in self._repr_fields().items())
+
+    def _repr_fields(self) -> dict:
+        return {}

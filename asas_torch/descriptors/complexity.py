@@ -1,0 +1,99 @@
+"""Operation counts per cell: the thesis's 3.4.2 method, and what we run.
+
+The thesis counts a 2-D filtering of an ``M x N`` image with an ``m x n``
+window as ``M N m n`` operations and sums over the filters of a descriptor
+(its printed figures: HOG 19,998, GIST 20,520,000, Textons 93,600,000 for
+"one image", where the GIST and Textons sums count one filter per scale or
+per filter group rather than every orientation). :func:`thesis_ops` applies
+the same formula to a descriptor as configured here, counting every filter;
+:func:`implemented_ops` estimates the multiply-adds of the path we actually
+run (direct convolution, or FFT with ``5 n log2 n`` per complex transform of
+``n`` points).
+"""
+
+from __future__ import annotations
+
+import math
+
+__all__ = ["THESIS_OPS", "thesis_ops", "implemented_ops", "complexity_rows"]
+
+#: The thesis's own totals (3.4.2), as printed.
+THESIS_OPS = {"hog": 19_998, "gist": 20_520_000, "textons": 93_600_000}
+
+
+def _fft_flops(n0: int, n1: int) -> float:
+    n = n0 * n1
+    return 5.0 * n * math.log2(n)
+
+
+def thesis_ops(descriptor, cell_size: int = 50) -> int:
+    """``sum over filters of M N m n`` for ``descriptor`` on a square cell."""
+    name = descriptor.name
+    if name == "hog":
+        from .hog import hog_scale_sizes
+
+        return sum(2 * 3 * m * m for m in hog_scale_sizes(cell_size, descriptor.scales, descriptor.resize))
+    if name == "gist":
+        return sum(s.kernels.shape[0] * cell_size**2 * s.side**2 for s in descriptor._bank)
+    if name == "textons":
+        k = descriptor.mr8.kernels
+        n_resp = descriptor.textons.shape[1]
+        # plus the nearest-texton search: an n_resp-dimensional distance per pixel and texton
+        return k.shape[0] * cell_size**2 * k.shape[-1] ** 2 + cell_size**2 * descriptor.n_textons * n_resp
+    raise ValueError(f"thesis_ops: unknown descriptor {name!r}")
+
+
+def implemented_ops(descriptor, cell_size: int = 50) -> int:
+    """Estimated floating-point operations per cell of the path we run."""
+    from .filters import fft_size
+
+    name = descriptor.name
+    n = cell_size
+    if name == "hog":
+        from .hog import hog_scale_sizes
+
+        sizes = hog_scale_sizes(n, descriptor.scales, descriptor.resize)
+        resized = [m for m in sizes if m != n]  # a scale at the cell's own size is not resized
+        resize = 2 * (n * n * sum(resized) + sum(n * m * m for m in resized))  # two matmuls
+        grads = sum(12 * m * m for m in sizes)  # 2 differences, hypot, atan2, binning
+        return int(resize + grads)
+    if name == "gist":
+        from .gist import _path
+
+        total = 0.0
+        for s in descriptor._bank:
+            k = s.kernels.shape[0]
+            path = _path(s.side, descriptor.conv)
+            if path == "direct":
+                total += 2 * 2 * k * n * n * s.side**2  # real + imaginary, multiply-add
+            elif path == "separable":
+                u = k // 2 + 1  # unique orientations (theta, pi - theta share)
+                total += 2 * (n * n * 2 * u * n + u * 2 * n * n * 2 * n) + 10 * k * n * n
+            else:
+                f = fft_size(n + 2 * s.radius)
+                total += _fft_flops(f, f) + k * (6 * f * f + _fft_flops(f, f) * (1 + n / f) / 2)
+        return int(total)
+    if name == "textons":
+        kern = descriptor.mr8.kernels
+        f = fft_size(n + 2 * (kern.shape[-1] // 2))
+        packed = (kern.shape[0] + 1) // 2
+        fft = _fft_flops(f, f) + packed * (6 * f * f + _fft_flops(f, f) * (1 + n / f) / 2)
+        nn = 2 * n * n * descriptor.n_textons * descriptor.textons.shape[1]
+        return int(fft + nn)
+    raise ValueError(f"implemented_ops: unknown descriptor {name!r}")
+
+
+def complexity_rows(descriptors: dict, cell_size: int = 50, measured: dict | None = None) -> list[dict]:
+    """One row per descriptor: thesis figure, thesis method here, our estimate, measured cells/s."""
+    rows = []
+    for name, d in descriptors.items():
+        rows.append(
+            {
+                "descriptor": name,
+                "thesis_printed": THESIS_OPS.get(name),
+                "thesis_method_ops": thesis_ops(d, cell_size),
+                "implemented_flops": implemented_ops(d, cell_size),
+                "cells_per_s": (measured or {}).get(name),
+            }
+        )
+    return rows

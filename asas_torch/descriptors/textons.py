@@ -1,0 +1,291 @@
+"""MR8 Textons: maximum-response filter bank, k-means texton dictionary,
+nearest-texton histogram.
+
+References:
+    Thesis 3.2.3; Varma & Zisserman, IJCV 62 (2005) (the MR8 bank).
+"""
+
+from __future__ import annotations
+
+import torch
+
+from ._base import Descriptor
+from ._checks import NotFittedError, check_cells, check_option, check_scales
+from .filters import MR8_SUPPORT, FFTBank, correlate_direct, correlate_fft, fft_size, mr8_bank
+
+__all__ = ["MR8", "mr8_responses", "TextonDictionary", "Textons", "texton_histogram"]
+
+_FFT_BUDGET = 12 * 2**20
+_HIST_SUB_BATCH = 128
+
+
+class MR8:
+    """The MR8 bank and its spectra: ``(B, 1, h, w)`` cells -> ``(B, 8, h, w)``.
+
+    Responses, in the thesis's order (3.2.3): Gaussian, LoG, the maximum over
+    orientations of ``|edge|`` at each scale, then of ``|bar|`` at each scale.
+    Taking absolute values makes an edge and the same edge turned by 180 deg
+    (which flips the sign of an odd filter) give the same response.
+    """
+
+    def __init__(self, scales=(1.0, 2.0, 4.0), n_orientations: int = 6, support: int = MR8_SUPPORT):
+        self.scales = check_scales(scales, "textons_scales")
+        self.n_orientations = n_orientations
+        self.support = support
+        self.kernels = mr8_bank(self.scales, n_orientations, support)
+        self.radius = support // 2
+        self.weight = torch.from_numpy(self.kernels[:, None])  # float64; cast per call
+        self._fft = {}
+
+    def bank(self, h: int, w: int) -> FFTBank:
+        if (h, w) not in self._fft:
+            size = (fft_size(h + 2 * self.radius), fft_size(w + 2 * self.radius))
+            self._fft[(h, w)] = FFTBank(self.kernels, size)
+        return self._fft[(h, w)]
+
+    def reduce(self, resp: torch.Tensor) -> torch.Tensor:
+        """``(B, 2 S n + 2, h, w)`` raw responses -> ``(B, 2 + 2 S, h, w)``."""
+        s, n = len(self.scales), self.n_orientations
+        b, _, h, w = resp.shape
+        oriented = resp[:, : 2 * s * n].abs().reshape(b, 2 * s, n, h, w).amax(2)
+        return torch.cat([resp[:, 2 * s * n :], oriented], 1)
+
+    def __call__(self, cells: torch.Tensor, conv: str = "auto") -> torch.Tensor:
+        return mr8_responses(cells, self, conv)
+
+
+def mr8_responses(cells: torch.Tensor, bank: MR8, conv: str = "auto") -> torch.Tensor:
+    """MR8 responses of mirror-padded cells, ``(B, 1, h, w) -> (B, 8, h, w)``.
+
+    ``conv="auto"`` uses the FFT (the 49x49 kernels are 5x slower as direct
+    conv2d); ``"direct"`` is kept for checking.
+    """
+    check_option("conv", conv, ("auto", "fft", "direct"))
+    h, w = cells.shape[-2:]
+    if conv == "direct":
+        return bank.reduce(correlate_direct(cells, bank.weight.to(cells.dtype)))
+    fb = bank.bank(h, w)
+    per_cell = fb.spectrum.shape[0] * fb.size[0] * fb.size[1] * 8
+    sub = max(1, _FFT_BUDGET // per_cell)
+    parts = []
+    for i in range(0, cells.shape[0], sub):  # sub-batches of cells, not single cells
+        resp = correlate_fft(cells[i : i + sub], fb)
+        parts.append(bank.reduce(resp))
+    return torch.cat(parts).to(cells.dtype)
+
+
+class TextonDictionary:
+    """k-means (Lloyd, k-means++ start) in torch; the textons are its centres.
+
+    Args:
+        n_textons: k (32).
+        max_iter: Lloyd iterations at most.
+        tol: stop when no centre moves more than ``tol`` (squared distance).
+        seed: seeds the k-means++ start.
+
+    Attributes:
+        centers_: ``(k, D)`` texton vectors (after ``fit``).
+        inertia_: sum of squared distances to the nearest centre.
+        n_iter_: Lloyd iterations run.
+
+    Example:
+        >>> d = TextonDictionary(4, seed=0).fit(torch.randn(500, 8))
+        >>> d.centers_.shape
+        torch.Size([4, 8])
+    """
+
+    def __init__(self, n_textons: int = 32, max_iter: int = 100, tol: float = 1e-10, seed: int = 0):
+        if not isinstance(n_textons, int) or n_textons < 1:
+            raise ValueError(f"n_textons: expected a positive integer, got {n_textons!r}")
+        self.n_textons, self.max_iter, self.tol, self.seed = n_textons, max_iter, tol, seed
+
+    @staticmethod
+    def _sqdist(x: torch.Tensor, c: torch.Tensor) -> torch.Tensor:
+        return (x.pow(2).sum(1, keepdim=True) - 2 * x @ c.T + c.pow(2).sum(1)).clamp_min_(0)
+
+    def fit(self, x: torch.Tensor) -> "TextonDictionary":
+        x = x.to(torch.float64)
+        n = x.shape[0]
+        if n < self.n_textons:
+            raise ValueError(f"TextonDictionary.fit: {n} samples for {self.n_textons} textons; need at least as many")
+        gen = torch.Generator().manual_seed(int(self.seed))
+        centers = x[torch.randint(n, (1,), generator=gen)]
+        closest = self._sqdist(x, centers)[:, 0]
+        for _ in range(1, self.n_textons):  # k-means++: k draws, each vectorised over all samples
+            weights = closest if float(closest.sum()) > 0 else torch.ones_like(closest)
+            # Draw proportional to D^2 by inverting the cumulative sum
+            # (torch.multinomial is limited to 2^24 categories).
+            cum = torch.cumsum(weights, 0)
+            pick = torch.searchsorted(cum, torch.rand(1, generator=gen, dtype=cum.dtype) * cum[-1]).clamp_(max=n - 1)
+            nxt = x[pick]
+            centers = torch.cat([centers, nxt])
+            closest = torch.minimum(closest, self._sqdist(x, nxt)[:, 0])
+        it = 0
+        for it in range(1, self.max_iter + 1):
+            label = self._sqdist(x, centers).argmin(1)
+            sums = torch.zeros_like(centers).index_add_(0, label, x)
+            counts = torch.bincount(label, minlength=self.n_textons).to(x.dtype)
+            # An empty cluster keeps its centre (deterministic, and rare after k-means++).
+            new = torch.where(counts[:, None] > 0, sums / counts.clamp_min(1)[:, None], centers)
+            shift = float((new - centers).pow(2).sum(1).max())
+            centers = new
+            if shift <= self.tol:
+                break
+        self.n_iter_ = it
+        self.centers_ = centers.to(torch.float32)
+        self.inertia_ = float(self._sqdist(x, centers).min(1).values.sum())
+        return self
+
+    def predict(self, x: torch.Tensor) -> torch.Tensor:
+        """Index of the nearest texton for each row of ``x (N, D)``."""
+        if not hasattr(self, "centers_"):
+            raise NotFittedError("TextonDictionary.predict: call fit first")
+        return self._sqdist(x.to(torch.float32), self.centers_).argmin(1)
+
+
+def texton_histogram(responses: torch.Tensor, textons: torch.Tensor) -> torch.Tensor:
+    """``(B, D, h, w)`` responses and ``(k, D)`` textons -> ``(B, k)`` histograms summing to 1."""
+    b, d, h, w = responses.shape
+    k = textons.shape[0]
+    x = responses.flatten(2).transpose(1, 2)  # (B, hw, D)
+    # argmin_k |x - t_k|^2 = argmin_k (|t_k|^2 - 2 x.t_k): |x|^2 is the same for all k.
+    label = torch.baddbmm(textons.pow(2).sum(1).expand(b, 1, k), x, textons.T.expand(b, d, k), alpha=-2).argmin(-1)
+    hist = responses.new_zeros((b, k)).scatter_add_(1, label, responses.new_ones(label.shape))
+    return hist / float(h * w)
+
+
+class Textons(Descriptor):
+    """MR8 Textons as a module: ``(B, 1, h, w) -> (B, n_textons)``.
+
+    ``fit(cells)`` draws ``pixels_per_cell`` random pixels (without
+    replacement, seeded) from every training cell's MR8 responses and learns
+    the texton dictionary with k-means; the dictionary is a persistent buffer
+    (``textons``), so it travels in ``state_dict`` with the library.
+
+    Args:
+        n_textons: dictionary size and descriptor length (32).
+        pixels_per_cell: pixels drawn per training cell (100).
+        scales: MR8 edge/bar scales (1, 2, 4).
+        n_orientations: MR8 orientations (6).
+        seed: seeds pixel sampling and k-means.
+        max_iter: k-means iterations at most.
+        chunk_size: cells filtered at once during ``fit``.
+        mode: "cell" or "dense" (for :meth:`describe_image`).
+
+    Example:
+        >>> t = Textons(n_textons=4).fit(torch.rand(8, 1, 50, 50))
+        >>> t(torch.rand(2, 1, 50, 50)).sum(1)
+        tensor([1., 1.])
+    """
+
+    name = "textons"
+
+    def __init__(
+        self,
+        n_textons: int = 32,
+        pixels_per_cell: int = 100,
+        scales=(1.0, 2.0, 4.0),
+        n_orientations: int = 6,
+        seed: int = 0,
+        max_iter: int = 100,
+        chunk_size: int = 2048,
+        mode: str = "cell",
+    ):
+        super().__init__(mode)
+        if not isinstance(n_textons, int) or n_textons < 1:
+            raise ValueError(f"n_textons: expected a positive integer, got {n_textons!r}")
+        if not isinstance(pixels_per_cell, int) or pixels_per_cell < 1:
+            raise ValueError(f"textons_pixels_per_cell: expected a positive integer, got {pixels_per_cell!r}")
+        self.n_textons, self.pixels_per_cell, self.seed = n_textons, pixels_per_cell, int(seed)
+        self.max_iter, self.chunk_size = int(max_iter), int(chunk_size)
+        self.mr8 = MR8(scales, n_orientations)
+        self.scales = self.mr8.scales
+        self.out_dim = n_textons
+        n_resp = 2 + 2 * len(self.scales)
+        # The bank as a (non-persistent) buffer so the module shows the exact
+        # kernels; the FFT spectra derived from it are cached per cell size.
+        self.register_buffer("mr8_kernels", torch.from_numpy(self.mr8.kernels).float(), persistent=False)
+        self.register_buffer("textons", torch.zeros(n_textons, n_resp))
+        self.register_buffer("fitted", torch.tensor(False))
+
+    @property
+    def min_size(self) -> int:
+        return self.mr8.support
+
+    @property
+    def is_fitted(self) -> bool:
+        return bool(self.fitted)
+
+    @property
+    def config(self):
+        from asas_torch.config import DescriptorConfig
+
+        return DescriptorConfig(
+            name="textons", n_textons=self.n_textons, textons_pixels_per_cell=self.pixels_per_cell,
+            textons_scales=list(self.scales), seed=self.seed, kmeans_iters=self.max_iter,
+            chunk_size=self.chunk_size, mode=self.mode,
+        )
+
+    @classmethod
+    def from_config(cls, cfg) -> "Textons":
+        return cls(cfg.n_textons, cfg.textons_pixels_per_cell, cfg.textons_scales, 6, cfg.seed,
+                   cfg.kmeans_iters, cfg.chunk_size, cfg.mode)
+
+    def sample_responses(self, cells: torch.Tensor) -> torch.Tensor:
+        """The "giant matrix": ``pixels_per_cell`` MR8 vectors per cell, ``(N * p, 8)``."""
+        cells = check_cells(cells, self.min_size, "Textons.fit")
+        if cells.shape[0] == 0:
+            raise ValueError("Textons.fit: no training cells given")
+        hw = cells.shape[-2] * cells.shape[-1]
+        p = min(self.pixels_per_cell, hw)
+        gen = torch.Generator().manual_seed(self.seed)
+        rows = []
+        with torch.no_grad():
+            for i in range(0, cells.shape[0], self.chunk_size):
+                chunk = cells[i : i + self.chunk_size]
+                resp = mr8_responses(chunk, self.mr8).flatten(2)  # (b, 8, hw)
+                pick = torch.rand(chunk.shape[0], hw, generator=gen).argsort(1)[:, :p]
+                rows.append(torch.gather(resp, 2, pick[:, None].expand(-1, resp.shape[1], -1)).transpose(1, 2))
+        return torch.cat(rows).reshape(-1, rows[0].shape[-1]).to(torch.float32)
+
+    def fit(self, cells: torch.Tensor) -> "Textons":
+        """Learn the texton dictionary from training cells ``(N, 1, h, w)``; returns ``self``."""
+        giant = self.sample_responses(cells)
+        kmeans = TextonDictionary(self.n_textons, self.max_iter, seed=self.seed).fit(giant)
+        self.dictionary_ = kmeans
+        self.textons.copy_(kmeans.centers_)
+        self.fitted.fill_(True)
+        return self
+
+    def _check_fitted(self):
+        if not self.is_fitted:
+            raise NotFittedError(
+                "Textons: the texton dictionary is not fitted; call fit(training_cells) or load a library "
+                "state_dict that holds it"
+            )
+
+    def forward(self, cells: torch.Tensor) -> torch.Tensor:
+        self._check_fitted()
+        return super().forward(cells)
+
+    def _describe(self, cells):
+        # Sub-batches: the responses (8 per pixel) and the pixel-to-texton
+        # distances (k per pixel) of a whole 2,048-cell chunk would take ~0.8 GB.
+        parts = []
+        for i in range(0, cells.shape[0], _HIST_SUB_BATCH):
+            resp = mr8_responses(cells[i : i + _HIST_SUB_BATCH], self.mr8)
+            parts.append(texton_histogram(resp, self.textons.to(resp.dtype)))
+        return torch.cat(parts)
+
+    def describe_image(self, images, cell_size):
+        self._check_fitted()
+        return super().describe_image(images, cell_size)
+
+    def _describe_dense(self, images, cell_size):
+        from .dense import dense_textons
+
+        return dense_textons(images, self.mr8, self.textons, cell_size)
+
+    def _repr_fields(self):
+        return dict(n_textons=self.n_textons, pixels_per_cell=self.pixels_per_cell, scales=self.scales,
+                    seed=self.seed, mode=self.mode, fitted=self.is_fitted)

@@ -1,0 +1,129 @@
+"""GIST: Gabor bank vs scikit-image, descriptor vs a plain scipy reference, invariances."""
+
+import math
+
+import numpy as np
+import pytest
+import scipy.ndimage as ndi
+import torch
+from skimage.filters import gabor_kernel as sk_gabor_kernel
+
+from asas_torch.descriptors import GIST, DescriptorInputError, gist
+from asas_torch.descriptors.filters import gabor_bank
+
+
+def textured_cells(n, size=50, seed=0):
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:size, 0:size].astype(float)
+    out = []
+    for _ in range(n):
+        img = np.zeros((size, size))
+        for _ in range(3):
+            a, f, ph = rng.uniform(0, np.pi), rng.uniform(0.03, 0.3), rng.uniform(0, 2 * np.pi)
+            img += rng.uniform(0.2, 1) * np.sin(2 * np.pi * f * (x * np.cos(a) + y * np.sin(a)) + ph)
+        img += 0.3 * rng.standard_normal((size, size))
+        out.append((img - img.min()) / (img.max() - img.min()))
+    return np.stack(out)
+
+
+def ref_kernel(sigma, theta, lam, window=6.0):
+    r = int(math.ceil(window / 2 * sigma))
+    y, x = np.mgrid[-r : r + 1, -r : r + 1].astype(float)
+    env = np.exp(-(x**2 + y**2) / (2 * sigma**2)) / (2 * np.pi * sigma**2)
+    return env * np.exp(2j * np.pi * (x * np.cos(theta) + y * np.sin(theta)) / lam)
+
+
+def ref_gist(cell, scales=(1, 2, 4, 6), n=8, wavelength="2sigma", ri="local"):
+    """One cell with scipy.ndimage.convolve (mirror borders), mean |response|."""
+    hists = []
+    for s in scales:
+        lam = float(wavelength[:-5]) * s if wavelength.endswith("sigma") else float(wavelength)
+        row = []
+        for j in range(n):
+            k = ref_kernel(s, j * np.pi / n, lam)
+            re = ndi.convolve(cell, k.real, mode="mirror")
+            im = ndi.convolve(cell, k.imag, mode="mirror")
+            row.append(np.hypot(re, im).mean())
+        hists.append(row)
+    h = np.array(hists)
+    if ri == "local":
+        h = np.stack([np.roll(r, -int(np.argmax(r))) for r in h])
+    elif ri == "global":
+        h = np.roll(h, -int(np.argmax(h.sum(0))), axis=1)
+    return h.ravel()
+
+
+def rel_err(a, b):
+    return np.abs(np.asarray(a, float) - b).max() / np.abs(b).max()
+
+
+class TestGaborBank:
+    @pytest.mark.parametrize("wavelength", ["4", "16", "2sigma", "4sigma"])
+    def test_matches_skimage_gabor_kernel(self, wavelength):
+        scales = (1.0, 2.0, 4.0, 6.0)
+        for s, stack in zip(scales, gabor_bank(scales, 8, wavelength)):
+            lam = float(wavelength[:-5]) * s if wavelength.endswith("sigma") else float(wavelength)
+            r = stack.shape[-1] // 2
+            assert stack.shape[-1] == 2 * math.ceil(3 * s) + 1
+            for j in range(8):
+                sk = sk_gabor_kernel(1 / lam, theta=j * np.pi / 8, sigma_x=s, sigma_y=s)
+                ky, kx = sk.shape[0] // 2, sk.shape[1] // 2  # skimage's window shrinks off-axis
+                ours = stack[j, r - ky : r + ky + 1, r - kx : r + kx + 1]
+                np.testing.assert_allclose(ours, sk, rtol=1e-9, atol=1e-12)
+
+
+class TestGISTReference:
+    @pytest.mark.parametrize(
+        "kw", [dict(), dict(ri="none", wavelength="8"), dict(ri="global", wavelength="4sigma")]
+    )
+    def test_matches_reference(self, kw):
+        cells = textured_cells(2, seed=1)
+        ours = gist(torch.from_numpy(cells).float()[:, None], **kw).numpy()
+        for i, c in enumerate(cells):
+            ref = ref_gist(c, **kw)
+            assert rel_err(ours[i] / ours[i].sum(), ref / ref.sum()) < 1e-4
+
+    @pytest.mark.parametrize("conv", ["direct", "fft", "separable"])
+    def test_conv_paths_agree(self, conv):
+        x = torch.from_numpy(textured_cells(3, seed=2)).float()[:, None]
+        auto = gist(x, ri="none").numpy()
+        assert rel_err(gist(x, ri="none", conv=conv).numpy(), auto) < 1e-4
+
+
+class TestGISTInvariance:
+    def test_rot90_local_ri(self):
+        cells = textured_cells(3, seed=3)
+        rot = np.stack([np.rot90(c) for c in cells]).copy()
+        for ri, same in [("local", True), ("global", True), ("none", False)]:
+            m = GIST(ri=ri)
+            a = m(torch.from_numpy(cells).float()[:, None]).numpy()
+            b = m(torch.from_numpy(rot).float()[:, None]).numpy()
+            assert (rel_err(b, a) < 1e-4) == same, ri
+
+    def test_constant_cell(self):
+        # A constant c stays constant under mirror padding, so each bin is
+        # c * |sum of the kernel| (the Gabor's small DC part), exactly.
+        d = GIST(ri="none")(torch.full((1, 1, 50, 50), 0.5, dtype=torch.float64)).numpy()[0]
+        expected = [0.5 * abs(ref_kernel(s, j * np.pi / 8, 2 * s).sum()) for s in (1, 2, 4, 6) for j in range(8)]
+        np.testing.assert_allclose(d, expected, rtol=1e-6)
+
+
+class TestGISTModule:
+    def test_shape_function_module(self):
+        x = torch.rand(3, 1, 40, 40)
+        m = GIST()
+        assert m(x).shape == (3, 32) and m.out_dim == 32 and m.min_size == 37
+        assert torch.equal(m(x), gist(x))
+        assert m.kernels_real.shape == (32, 37, 37) and not any(True for _ in m.parameters())
+
+    def test_too_small_and_bad_options(self):
+        with pytest.raises(DescriptorInputError, match=r"smaller than the largest filter support 37x37"):
+            GIST()(torch.rand(2, 1, 30, 30))
+        with pytest.raises(ValueError, match="wavelength='3sigma'"):
+            GIST(wavelength="3sigma")
+
+    def test_gradcheck(self):
+        x = torch.rand(1, 1, 13, 13, dtype=torch.float64, requires_grad=True)
+        for conv in ("direct", "separable"):
+            f = lambda t: gist(t, scales=(1.0, 2.0), ri="none", conv=conv)  # noqa: E731
+            assert torch.autograd.gradcheck(f, (x,), eps=1e-6, atol=1e-5, fast_mode=True)

@@ -1,0 +1,187 @@
+"""HOG: equality with a plain numpy/scikit-image reference, invariances, options."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from skimage.transform import resize as sk_resize
+
+from asas_torch.descriptors import HOG, DescriptorInputError, hog, rotate_invariant
+from asas_torch.descriptors.hog import hog_scale_sizes
+
+
+def textured_cells(n, size=50, seed=0):
+    """Random oriented gratings plus noise, in [0, 1], float64 numpy (n, size, size)."""
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:size, 0:size].astype(float)
+    out = []
+    for _ in range(n):
+        img = np.zeros((size, size))
+        for _ in range(3):
+            a, f, ph = rng.uniform(0, np.pi), rng.uniform(0.03, 0.3), rng.uniform(0, 2 * np.pi)
+            img += rng.uniform(0.2, 1) * np.sin(2 * np.pi * f * (x * np.cos(a) + y * np.sin(a)) + ph)
+        img += 0.3 * rng.standard_normal((size, size))
+        img = (img - img.min()) / (img.max() - img.min())
+        out.append(img)
+    return np.stack(out)
+
+
+def ref_hog(cell, scales=(1, 2, 4, 6), n=8, ri="local", normalize="none", resize="1/sigma", magnitude="mean"):
+    """One cell, the thesis's algorithm written plainly (numpy + skimage)."""
+    width = 180.0 / n
+    hists = []
+    for s, m in zip(scales, hog_scale_sizes(cell.shape[0], scales, resize)):
+        img = sk_resize(cell, (m, m), order=1, anti_aliasing=True, mode="reflect")
+        p = np.pad(img, 1, mode="edge")
+        dx = p[1:-1, 2:] - p[1:-1, :-2]
+        dy = p[2:, 1:-1] - p[:-2, 1:-1]
+        mag = np.hypot(dx, dy)
+        ang = np.degrees(np.arctan2(dy, dx)) % 180.0
+        ang[ang >= 180.0 - width / 2] -= 180.0  # bin 0 wraps around 180
+        edges = -width / 2 + width * np.arange(n + 1)
+        hst, _ = np.histogram(ang, bins=edges, weights=mag)
+        hists.append(hst / (m * m) if magnitude == "mean" else hst)
+    h = np.stack(hists)
+    if ri == "local":
+        h = np.stack([np.roll(r, -int(np.argmax(r))) for r in h])
+    elif ri == "global":
+        h = np.roll(h, -int(np.argmax(h.sum(0))), axis=1)
+    d = h.ravel()
+    if normalize == "l1":
+        d = d / max(d.sum(), 1e-12)
+    elif normalize == "l2":
+        d = d / max(np.linalg.norm(d), 1e-12)
+    return d
+
+
+def rel_err(a, b):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    return np.abs(a - b).max() / np.abs(b).max()
+
+
+class TestHOGReference:
+    @pytest.mark.parametrize(
+        "kw",
+        [
+            dict(),
+            dict(ri="none"),
+            dict(ri="global", normalize="l1"),
+            dict(normalize="l2", resize="0.5/sigma"),
+            dict(magnitude="sum", ri="none"),
+            dict(scales=(0.5, 1, 1.5, 2)),
+        ],
+    )
+    def test_matches_reference_float64(self, kw):
+        cells = textured_cells(4, seed=1)
+        ours = hog(torch.from_numpy(cells)[:, None], **kw).numpy()
+        for i, c in enumerate(cells):
+            ref = ref_hog(c, **kw)
+            d1, d2 = ours[i] / np.abs(ours[i]).sum(), ref / np.abs(ref).sum()
+            assert rel_err(d1, d2) < 1e-4
+
+    @pytest.mark.parametrize("n", [5, 6])
+    def test_other_orientation_counts(self, n):
+        cells = textured_cells(2, seed=7)
+        ours = hog(torch.from_numpy(cells)[:, None], n_orientations=n).numpy()
+        assert ours.shape == (2, 4 * n)
+        for i, c in enumerate(cells):
+            ref = ref_hog(c, n=n)
+            assert rel_err(ours[i] / ours[i].sum(), ref / ref.sum()) < 1e-4
+
+    def test_float32_matches_reference(self):
+        cells = textured_cells(6, seed=2)
+        ours = HOG()(torch.from_numpy(cells).float()[:, None]).numpy()
+        for i, c in enumerate(cells):
+            ref = ref_hog(c)
+            assert rel_err(ours[i] / ours[i].sum(), ref / ref.sum()) < 1e-4
+
+    def test_hand_made_ramp(self):
+        # A horizontal ramp: all gradient at 0 deg; with the replicated border
+        # dx = 2 * slope inside and 1 * slope on the two border columns.
+        x = torch.linspace(0, 1, 50, dtype=torch.float64).repeat(50, 1)[None, None]
+        d = hog(x, scales=(1,), ri="none", magnitude="sum")
+        slope = 1 / 49
+        expected = 50 * (48 * 2 * slope + 2 * slope)
+        assert d[0, 0].item() == pytest.approx(expected, rel=1e-9)
+        assert d[0, 1:].abs().max().item() < 1e-12
+        # The same ramp vertically lands in the 90-degree bin (bin 4).
+        d = hog(x.transpose(-1, -2), scales=(1,), ri="none", magnitude="sum")
+        assert d[0, 4].item() == pytest.approx(expected, rel=1e-9)
+
+    def test_bin_centres_and_wrap(self):
+        # Gradients at exactly k * 22.5 deg fall in bin k; 175 deg wraps to bin 0.
+        size = 50
+        yy, xx = np.mgrid[0:size, 0:size].astype(float)
+        for deg, expected_bin in [(0, 0), (22.5, 1), (45, 2), (90, 4), (157.5, 7), (175, 0), (-45, 6), (-30, 7)]:
+            a = math.radians(deg)
+            img = (xx * math.cos(a) + yy * math.sin(a)) / 200 + 0.5
+            d = hog(torch.from_numpy(img)[None, None], scales=(1,), ri="none")
+            assert int(d[0].argmax()) == expected_bin, deg
+
+
+class TestHOGInvariance:
+    def test_rot90_local_ri(self):
+        cells = textured_cells(4, seed=3)
+        rot = np.stack([np.rot90(c) for c in cells]).copy()
+        m = HOG(ri="local")
+        a, b = m(torch.from_numpy(cells).float()[:, None]), m(torch.from_numpy(rot).float()[:, None])
+        assert rel_err(b.numpy(), a.numpy()) < 1e-4
+        m = HOG(ri="none")
+        a, b = m(torch.from_numpy(cells).float()[:, None]), m(torch.from_numpy(rot).float()[:, None])
+        assert rel_err(b.numpy(), a.numpy()) > 0.05
+
+    def test_rot90_global_ri(self):
+        cells = textured_cells(3, seed=4)
+        rot = np.stack([np.rot90(c, 3) for c in cells]).copy()
+        m = HOG(ri="global")
+        a, b = m(torch.from_numpy(cells).float()[:, None]), m(torch.from_numpy(rot).float()[:, None])
+        assert rel_err(b.numpy(), a.numpy()) < 1e-4
+
+    @pytest.mark.parametrize("normalize", ["none", "l1", "l2"])
+    def test_constant_cell_is_zero(self, normalize):
+        d = HOG(normalize=normalize)(torch.full((2, 1, 50, 50), 0.7))
+        assert torch.isfinite(d).all() and d.abs().max() == 0
+
+    def test_normalisations(self):
+        x = torch.from_numpy(textured_cells(3, seed=5)).float()[:, None]
+        assert torch.allclose(HOG(normalize="l1")(x).sum(1), torch.ones(3), atol=1e-6)
+        assert torch.allclose(HOG(normalize="l2")(x).norm(dim=1), torch.ones(3), atol=1e-6)
+
+    def test_rotate_invariant_hand_made(self):
+        h = torch.tensor([[[0.0, 3, 1, 0], [2, 0, 0, 5]]])
+        assert rotate_invariant(h, "local").tolist() == [[[3, 1, 0, 0], [5, 2, 0, 0]]]
+        # sum = [2, 3, 1, 5] -> shift 3 for both scales
+        assert rotate_invariant(h, "global").tolist() == [[[0, 0, 3, 1], [5, 2, 0, 0]]]
+        assert torch.equal(rotate_invariant(h, "none"), h)
+
+
+class TestHOGModule:
+    def test_shape_and_module_equals_function(self):
+        x = torch.rand(5, 1, 50, 50)
+        m = HOG(ri="global", normalize="l2")
+        assert m(x).shape == (5, 32) and m.out_dim == 32
+        assert torch.equal(m(x), hog(x, ri="global", normalize="l2"))
+
+    def test_non_contiguous_input(self):
+        x = torch.rand(3, 1, 50, 50)
+        xt = x.transpose(-1, -2)
+        assert not xt.is_contiguous()
+        assert torch.allclose(HOG()(xt), HOG()(xt.contiguous()))
+
+    def test_sizes(self):
+        assert hog_scale_sizes(50, (1, 2, 4, 6)) == [50, 25, 12, 8]
+        assert hog_scale_sizes(50, (1, 2, 4, 6), "0.5/sigma") == [25, 12, 6, 4]
+
+    def test_gradcheck(self):
+        x = torch.rand(1, 1, 10, 10, dtype=torch.float64, requires_grad=True)
+        f = lambda t: hog(t, scales=(1, 2), ri="none")  # noqa: E731
+        assert torch.autograd.gradcheck(f, (x,), eps=1e-7, atol=1e-5, fast_mode=True)
+
+    def test_bad_options(self):
+        with pytest.raises(ValueError, match="normalize='l3'.*'l1'"):
+            HOG(normalize="l3")
+        with pytest.raises(ValueError, match="ri="):
+            HOG(ri="both")
+        with pytest.raises(DescriptorInputError, match="smaller than the largest filter support"):
+            HOG()(torch.rand(1, 1, 10, 10))

@@ -1,0 +1,158 @@
+"""MR8 Textons: bank properties, responses vs scipy.ndimage, k-means, histograms, persistence."""
+
+import math
+
+import numpy as np
+import pytest
+import scipy.ndimage as ndi
+from scipy.signal import fftconvolve
+import torch
+
+from asas_torch.descriptors import MR8, NotFittedError, TextonDictionary, Textons, mr8_responses
+from asas_torch.descriptors.filters import mr8_bank
+
+
+def textured_cells(n, size=50, seed=0):
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:size, 0:size].astype(float)
+    out = []
+    for _ in range(n):
+        img = np.zeros((size, size))
+        for _ in range(3):
+            a, f, ph = rng.uniform(0, np.pi), rng.uniform(0.03, 0.3), rng.uniform(0, 2 * np.pi)
+            img += rng.uniform(0.2, 1) * np.sin(2 * np.pi * f * (x * np.cos(a) + y * np.sin(a)) + ph)
+        img += 0.3 * rng.standard_normal((size, size))
+        out.append((img - img.min()) / (img.max() - img.min()))
+    return np.stack(out)
+
+
+def ref_mr8(cell, bank):
+    """All 38 filters (scipy fftconvolve on the mirror-padded cell) and the maxima."""
+    r = bank.shape[-1] // 2
+    padded = np.pad(cell, r, mode="reflect")  # numpy "reflect" = scipy.ndimage "mirror"
+    resp = np.stack([fftconvolve(padded, k[::-1, ::-1], mode="valid") for k in bank])
+    edge = np.abs(resp[:18]).reshape(3, 6, *cell.shape).max(1)
+    bar = np.abs(resp[18:36]).reshape(3, 6, *cell.shape).max(1)
+    return np.concatenate([resp[36:38], edge, bar])  # Gaussian, LoG, 3 edge, 3 bar
+
+
+@pytest.fixture(scope="module")
+def fitted():
+    cells = torch.from_numpy(textured_cells(6, seed=4)).float()[:, None]
+    return Textons(n_textons=8, seed=0).fit(cells), cells
+
+
+class TestMR8Bank:
+    def test_bank_properties(self):
+        bank = mr8_bank()
+        assert bank.shape == (38, 49, 49)
+        np.testing.assert_allclose(bank.sum(axis=(1, 2)), 0, atol=1e-12)
+        np.testing.assert_allclose(np.abs(bank).sum(axis=(1, 2)), 1, rtol=1e-12)
+        flipped = bank[:, ::-1, ::-1]
+        # Edge filters are odd up to their (removed) mean, bar filters even.
+        np.testing.assert_allclose(flipped[:18] - flipped[:18].mean((1, 2), keepdims=True), -bank[:18], atol=1e-12)
+        np.testing.assert_allclose(flipped[18:], bank[18:], atol=1e-12)
+        # Orientation 90 deg of scale 1 is orientation 0 rotated by 90 deg.
+        np.testing.assert_allclose(np.rot90(bank[18]), bank[21], atol=1e-12)
+
+    def test_edge_filter_hand_made(self):
+        # Scale-1 edge at 0 deg: x-derivative of G(3) along x times G(1) across y.
+        # Its value at (row 0, col 1) relative to (row 0, col 2) is known in closed form
+        # before normalisation; normalisation (minus mean, over L1) keeps differences' ratio.
+        b = mr8_bank()[0]
+        c = 24
+        g = lambda u, s: math.exp(-u * u / (2 * s * s))  # noqa: E731
+        d = lambda u, s: -u / (s * s) * g(u, 1)  # noqa: E731  (derivative across, sigma 1)
+        # f(y, x) ~ G_3(x) * dG_1(y): along x = column offset, across = row offset
+        v = lambda dy, dx: g(dx, 3) * d(dy, 1)  # noqa: E731
+        ratio = (b[c + 1, c + 2] - b[c, c + 2]) / (b[c + 1, c] - b[c, c])
+        assert ratio == pytest.approx((v(1, 2) - v(0, 2)) / (v(1, 0) - v(0, 0)), rel=1e-9)
+
+    def test_responses_match_scipy(self):
+        cells = textured_cells(2, seed=1)
+        ours = mr8_responses(torch.from_numpy(cells)[:, None], MR8()).numpy()
+        bank = mr8_bank()
+        for i, c in enumerate(cells):
+            ref = ref_mr8(c, bank)
+            assert np.abs(ours[i] - ref).max() / np.abs(ref).max() < 1e-6
+
+    def test_reference_padding_is_ndimage_mirror(self):
+        cell = textured_cells(1, seed=3)[0]
+        bank = mr8_bank()
+        ref = ref_mr8(cell, bank)
+        edge0 = np.abs(np.stack([ndi.correlate(cell, k, mode="mirror") for k in bank[:6]])).max(0)
+        np.testing.assert_allclose(ref[2], edge0, atol=1e-10)
+
+    def test_direct_equals_fft(self):
+        x = torch.from_numpy(textured_cells(1, seed=2)).float()[:, None]
+        a, b = mr8_responses(x, MR8(), "fft"), mr8_responses(x, MR8(), "direct")
+        assert (a - b).abs().max() / b.abs().max() < 1e-4
+
+
+class TestTextonDictionary:
+    def test_recovers_blob_centres(self):
+        g = torch.Generator().manual_seed(0)
+        centres = torch.tensor([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0], [10.0, 10.0]])
+        x = (centres[:, None] + 0.3 * torch.randn(4, 200, 2, generator=g)).reshape(-1, 2)
+        d = TextonDictionary(4, seed=3).fit(x)
+        found = d.centers_[torch.cdist(centres, d.centers_).argmin(1)]
+        assert (found - centres).abs().max() < 0.1
+        # inertia = sum of squared distances to the fitted centres
+        ref = torch.cdist(x.double(), d.centers_.double()).min(1).values.pow(2).sum()
+        assert d.inertia_ == pytest.approx(ref.item(), rel=1e-4)
+
+    def test_seeded(self):
+        x = torch.randn(600, 8, generator=torch.Generator().manual_seed(1))
+        a = TextonDictionary(8, seed=5).fit(x).centers_
+        b = TextonDictionary(8, seed=5).fit(x).centers_
+        c = TextonDictionary(8, seed=6).fit(x).centers_
+        assert torch.equal(a, b) and not torch.equal(a, c)
+
+    def test_too_few_samples(self):
+        with pytest.raises(ValueError, match="3 samples for 4 textons"):
+            TextonDictionary(4).fit(torch.randn(3, 2))
+
+
+class TestTextons:
+    def test_histogram_matches_reference(self, fitted):
+        t, _ = fitted
+        cells = textured_cells(2, seed=5)
+        ours = t(torch.from_numpy(cells)[:, None]).numpy()
+        bank, centres = mr8_bank(), t.textons.double().numpy()
+        for i, c in enumerate(cells):
+            mr = ref_mr8(c, bank).reshape(8, -1).T
+            label = np.linalg.norm(mr[:, None] - centres[None], axis=-1).argmin(1)
+            ref = np.bincount(label, minlength=8) / label.size
+            np.testing.assert_allclose(ours[i], ref, atol=1e-12)
+            assert ours[i].sum() == pytest.approx(1.0)
+
+    def test_fit_reproducible_and_seeded(self, fitted):
+        t, cells = fitted
+        again = Textons(n_textons=8, seed=0).fit(cells)
+        other = Textons(n_textons=8, seed=1).fit(cells)
+        assert torch.equal(t.textons, again.textons) and not torch.equal(t.textons, other.textons)
+
+    def test_sampling_counts(self, fitted):
+        t, cells = fitted
+        giant = t.sample_responses(cells)
+        assert giant.shape == (6 * 100, 8)
+        # without replacement: 100 distinct responses per cell
+        assert all(len(torch.unique(giant[i * 100 : (i + 1) * 100, 0])) == 100 for i in range(6))
+
+    def test_state_dict_round_trip(self, fitted):
+        t, cells = fitted
+        fresh = Textons(n_textons=8)
+        assert not fresh.is_fitted
+        fresh.load_state_dict(t.state_dict())
+        assert fresh.is_fitted and torch.equal(fresh(cells), t(cells))
+        assert set(t.state_dict()) == {"textons", "fitted"}
+
+    def test_not_fitted(self):
+        with pytest.raises(NotFittedError, match="not fitted; call fit"):
+            Textons()(torch.rand(1, 1, 50, 50))
+
+    def test_shape_and_small_cells(self, fitted):
+        t, cells = fitted
+        assert t(cells).shape == (6, 8) and Textons().out_dim == 32
+        with pytest.raises(ValueError, match="smaller than the largest filter support 49x49"):
+            t(torch.rand(1, 1, 40, 40))
