@@ -58,7 +58,10 @@ class PreprocessConfig:
     #: Intensity normalisation: "image" scales each whole image (or, for
     #: pre-cut cells, each source image named by a manifest) so its mean equals
     #: the library's reference mean; "none" leaves intensities as read.
-    intensity_normalization: Literal["image", "none"] = "image"
+    #: Default "none": on the real Mars cells (5-fold CV grouped by scene)
+    #: per-image normalisation cost HOG k-NN 2.6 points and SVM 0.6
+    #: (docs/results/sweep_defaults.md, docs/classification.md).
+    intensity_normalization: Literal["image", "none"] = "none"
 
 
 @dataclass
@@ -114,7 +117,10 @@ class ITRule:
 class ClassifierConfig:
     """Nearest-neighbour classification (thesis 3.3)."""
 
-    k: int = 25
+    #: Neighbours of the k-NN. The thesis's 25 was arbitrary (its future
+    #: work); 15 scored best in 5-fold CV grouped by scene on the Mars cells
+    #: (docs/results/sweep_defaults.md; 25 is 0.4 points lower).
+    k: int = 15
     #: "fixed" uses each rule's threshold; "adaptive" learns thresholds from
     #: the library and re-learns them when it changes; "none" disables IT.
     intensity_thresholding: Literal["none", "fixed", "adaptive"] = "adaptive"
@@ -130,8 +136,9 @@ class ClassifierConfig:
     #: the rule's two classes). See docs/classification.md.
     adaptive_rule: Literal["loo", "youden"] = "loo"
     #: Multi-class SVM (thesis future work) on standardised descriptors.
-    svm_kernel: Literal["rbf", "linear", "poly"] = "rbf"
-    svm_C: float = 1.0
+    #: (linear, C = 3 scored best in grouped CV; docs/results/sweep_defaults.md)
+    svm_kernel: Literal["rbf", "linear", "poly"] = "linear"
+    svm_C: float = 3.0
 
 
 @dataclass

@@ -5,7 +5,7 @@
 preprocess:
   far_field_fraction: 0.4
   cell_size: 50
-  intensity_normalization: image
+  intensity_normalization: none
 descriptor:
   name: hog
   scales: [1, 2, 4, 6]
@@ -22,13 +22,16 @@ descriptor:
   mode: cell
   chunk_size: 2048
 classifier:
-  k: 25
+  k: 15
   intensity_thresholding: adaptive
   it_rules:
     - {source: gravel, target: bedrock, threshold: null}
   classes: [sand, bedrock, gravel]
   chunk_size: 8192
   fifo_capacity: 0
+  adaptive_rule: loo
+  svm_kernel: linear
+  svm_C: 3.0
 traffic:
   terrains: [bedrock, gravel, sand]
   queue_size: 20

@@ -1,0 +1,396 @@
+"""The evaluation harness: train/test or grouped cross-validation of NN, k-NN,
+k-NN + IT (fixed and adaptive) and SVM on labelled cells, written as
+``metrics.json``, ``table.md`` (the shape of thesis tables 14-17), confusion
+PNGs and TensorBoard logs.
+
+Per split, in this order (so no test information reaches the library):
+
+1. the reference mean intensity is the mean of the *training* cells;
+2. with ``intensity_normalization == "image"`` every source image (the
+   ``groups``: a manifest's ``scene``) of train and test is scaled so its
+   cells' mean equals that reference (one factor per image, never per cell);
+3. the descriptor is built and fitted on the training cells (textons learn
+   their dictionary here), then describes both sets;
+4. each method is fitted on the training descriptors / intensities and
+   predicts the test cells.
+
+Confusion matrices are summed over folds (pooled), so a class missing from
+one fold's test scenes still gets one accuracy over all its cells.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import torch
+
+from .knn import KNNClassifier, loo_neighbors, vote
+from .metrics import confusion_matrix, summarize
+from .selection import DEFAULT_KS, grouped_folds, select_k
+from .svm import SVMClassifier
+from .thresholding import IntensityThresholder
+
+__all__ = ["EvalSetup", "evaluate", "cross_validate", "library_loo_predictions", "group_ids", "describe_cells", "write_outputs", "markdown_table", "ALL_METHODS",
+           "REQUIRED_METHODS"]
+
+#: Methods whose names outside checks read from metrics.json.
+REQUIRED_METHODS = ("nn", "knn", "knn_it_fixed", "knn_it_adaptive", "svm")
+#: Extra methods: k chosen by grouped CV inside each training fold, and SVM + adaptive IT.
+ALL_METHODS = REQUIRED_METHODS + ("knn_cv", "svm_it_adaptive")
+
+
+@dataclass
+class EvalSetup:
+    """What the harness needs besides the cells.
+
+    Attributes:
+        descriptor_factory: ``() -> nn.Module`` with ``fit(cells)`` and
+            ``forward (B,1,h,w) -> (B,D)``; called once per split.
+        classes: class names (the cells' label order).
+        k: neighbours of ``knn`` (thesis: 25).
+        it_rules: ``(source, target, fixed threshold or None)`` by class name.
+        intensity_normalization: ``"image"`` or ``"none"``.
+        svm_kernel, svm_C: SVM parameters.
+        methods: which methods to run (subset of :data:`ALL_METHODS`).
+        chunk_size: descriptor batch size.
+        ks: candidate k for ``knn_cv``.
+        adaptive_rule: how adaptive IT thresholds are learned (``loo`` or
+            ``youden``; see :mod:`asas_torch.classify.thresholding`).
+    """
+
+    descriptor_factory: Callable
+    classes: Sequence[str]
+    k: int = 25
+    it_rules: Sequence[tuple] = (("gravel", "bedrock", None),)
+    intensity_normalization: str = "none"
+    svm_kernel: str = "linear"
+    svm_C: float = 3.0
+    methods: Sequence[str] = REQUIRED_METHODS
+    chunk_size: int = 2048
+    ks: Sequence[int] = DEFAULT_KS
+    descriptor_name: str = ""
+    adaptive_rule: str = "loo"
+    #: The descriptor learns nothing and is positively homogeneous in the
+    #: image scale (D(a x) = a^p D(x): HOG, GIST). Then it runs once on all
+    #: cells and every fold reuses the result (see :func:`evaluate`).
+    homogeneous: bool = False
+    extra: dict = field(default_factory=dict)
+
+
+def describe_cells(descriptor, cells: torch.Tensor, chunk_size: int = 2048) -> torch.Tensor:
+    """Descriptors of ``cells`` in chunks (bounded memory), no autograd."""
+    out = []
+    with torch.no_grad():
+        for i in range(0, cells.shape[0], chunk_size):
+            out.append(descriptor(cells[i : i + chunk_size]).to(torch.float32))
+    if not out:
+        return torch.zeros(0, 0)
+    return torch.cat(out)
+
+
+def _normalise(cells, reference_mean: float, mode: str):
+    from asas_torch.data.cells import normalize_cells_by_group
+
+    if mode == "none":
+        return cells
+    if mode != "image":
+        raise ValueError(f"intensity_normalization: {mode!r} is not one of image, none")
+    return normalize_cells_by_group(cells, reference_mean)
+
+
+def _rule_indices(rules, classes) -> list[tuple[int, int, float | None]]:
+    out = []
+    for s, t, *th in rules:
+        if s in classes and t in classes:
+            out.append((list(classes).index(s), list(classes).index(t), th[0] if th else None))
+    return out
+
+
+def group_ids(groups) -> torch.Tensor:
+    """Integer ids of group names (``-1`` for None)."""
+    names: dict = {}
+    return torch.tensor([-1 if g is None else names.setdefault(g, len(names)) for g in groups], dtype=torch.int64)
+
+
+def library_loo_predictions(descriptors, labels, groups, k: int, n_classes: int) -> torch.Tensor:
+    """k-NN predictions of each library cell from the cells of *other*
+    groups (scenes): the library's own honest predictions, for the ``loo``
+    adaptive IT rule."""
+    gid = None if groups is None else group_ids(groups)
+    idx = loo_neighbors(descriptors, k, gid)
+    labels = torch.as_tensor(labels, dtype=torch.int64)
+    return vote(labels[idx], n_classes)[0]
+
+
+def _run_split(train, test, setup: EvalSetup, seed: int, timings: dict,
+               cached=None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Predictions of every method on one split: ``{method: (y_true, y_pred)}``.
+
+    ``cached`` = (train descriptors, test descriptors, train unit
+    intensities, test unit intensities) from cells normalised to mean 1 (see
+    :func:`evaluate`); the fold's reference mean then only scales intensities.
+    """
+    from asas_torch.data.cells import reference_mean_of
+
+    classes = list(setup.classes)
+    n_classes = len(classes)
+    ref = reference_mean_of(train)
+    if cached is not None:
+        d_tr, d_te, u_tr, u_te = cached
+        scale = ref if setup.intensity_normalization == "image" else 1.0
+        train_n = dataclasses.replace(train, intensities=u_tr * scale)
+        test_n = dataclasses.replace(test, intensities=u_te * scale)
+    else:
+        train_n = _normalise(train, ref, setup.intensity_normalization)
+        test_n = _normalise(test, ref, setup.intensity_normalization)
+        t0 = time.perf_counter()
+        desc = setup.descriptor_factory()
+        if hasattr(desc, "fit"):
+            desc = desc.fit(train_n.cells) or desc
+        timings["descriptor_fit_s"] = timings.get("descriptor_fit_s", 0.0) + time.perf_counter() - t0
+        t0 = time.perf_counter()
+        d_tr = describe_cells(desc, train_n.cells, setup.chunk_size)
+        d_te = describe_cells(desc, test_n.cells, setup.chunk_size)
+        timings["describe_s"] = timings.get("describe_s", 0.0) + time.perf_counter() - t0
+        timings["described"] = timings.get("described", 0) + len(train_n) + len(test_n)
+
+    y_tr, y_te = train_n.labels, test_n.labels
+    i_tr, i_te = train_n.intensities, test_n.intensities
+    rules = _rule_indices(setup.it_rules, classes)
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+    def record(name: str, pred, seconds: float):
+        out[name] = (y_te.numpy(), np.asarray(torch.as_tensor(pred)))
+        timings.setdefault("predict_s", {}).setdefault(name, 0.0)
+        timings["predict_s"][name] += seconds
+
+    methods = set(setup.methods)
+    knn_needed = methods & {"knn", "knn_it_fixed", "knn_it_adaptive"}
+    if "nn" in methods:
+        t0 = time.perf_counter()
+        pred = KNNClassifier(1).fit(d_tr, y_tr, n_classes).predict(d_te)
+        record("nn", pred, time.perf_counter() - t0)
+    if knn_needed:
+        t0 = time.perf_counter()
+        knn_pred = KNNClassifier(setup.k).fit(d_tr, y_tr, n_classes).predict(d_te)
+        t_knn = time.perf_counter() - t0
+        if "knn" in methods:
+            record("knn", knn_pred, t_knn)
+        for mode in ("fixed", "adaptive"):
+            name = f"knn_it_{mode}"
+            if name in methods:
+                loo = None
+                if mode == "adaptive" and setup.adaptive_rule == "loo":
+                    loo = library_loo_predictions(d_tr, y_tr, train_n.groups, setup.k, n_classes)
+                # Learning the thresholds is library-time work, not per-query cost.
+                it = IntensityThresholder(rules, mode, setup.adaptive_rule).fit(i_tr, y_tr, loo)
+                t0 = time.perf_counter()
+                pred = it.transform(knn_pred, i_te)
+                record(name, pred, t_knn + time.perf_counter() - t0)
+                timings.setdefault("thresholds", {}).setdefault(name, []).append(it.thresholds_)
+    if "knn_cv" in methods:
+        inner = min(5, len(set(train_n.groups)))
+        best_k, _ = select_k(d_tr, y_tr, train_n.groups, setup.ks, inner, n_classes, seed)
+        t0 = time.perf_counter()
+        pred = KNNClassifier(best_k).fit(d_tr, y_tr, n_classes).predict(d_te)
+        record("knn_cv", pred, time.perf_counter() - t0)
+        timings.setdefault("chosen_k", []).append(best_k)
+    if methods & {"svm", "svm_it_adaptive"}:
+        svm = SVMClassifier(setup.svm_kernel, setup.svm_C).fit(d_tr, y_tr, n_classes)
+        t0 = time.perf_counter()
+        svm_pred = svm.predict(d_te)
+        t_svm = time.perf_counter() - t0
+        if "svm" in methods:
+            record("svm", svm_pred, t_svm)
+        if "svm_it_adaptive" in methods:
+            loo = None
+            if setup.adaptive_rule == "loo":
+                loo = library_loo_predictions(d_tr, y_tr, train_n.groups, setup.k, n_classes)
+            it = IntensityThresholder(rules, "adaptive", setup.adaptive_rule).fit(i_tr, y_tr, loo)
+            record("svm_it_adaptive", it.transform(torch.as_tensor(svm_pred), i_te), t_svm)
+    return out
+
+
+def evaluate(train, setup: EvalSetup, test=None, folds: int = 5, seed: int = 0, progress: bool | None = None) -> dict:
+    """Score every method of ``setup``; returns the metrics.json dict.
+
+    Args:
+        train: :class:`~asas_torch.data.cells.LabelledCells` (its ``groups``
+            are the scenes).
+        setup: :class:`EvalSetup`.
+        test: held-out cells; None cross-validates ``train`` over ``folds``
+            folds of whole groups.
+        folds: number of grouped folds (without ``test``).
+        seed: fold assignment seed.
+
+    Returns:
+        ``{"descriptor", "classes", "protocol", "methods": {name: summary}, ...}``
+        (see :func:`~asas_torch.classify.metrics.summarize`).
+    """
+    from tqdm import tqdm
+
+    classes = list(setup.classes)
+    for name in setup.methods:
+        if name not in ALL_METHODS:
+            raise ValueError(f"methods: {name!r} is not one of {', '.join(ALL_METHODS)}")
+    if list(train.classes) != classes:
+        raise ValueError(f"train: classes {train.classes} differ from the requested {classes}")
+    if test is not None and list(test.classes) != classes:
+        raise ValueError(f"test: classes {test.classes} differ from the requested {classes}")
+    timings: dict = {}
+    conf = {m: np.zeros((len(classes), len(classes)), dtype=np.int64) for m in setup.methods}
+    if test is not None:
+        splits = [(train, test)]
+        index_pairs = [(None, None)]
+        protocol = {"type": "train/test", "n_train": len(train), "n_test": len(test)}
+    else:
+        pairs = grouped_folds(train.groups, train.labels, folds, seed)
+        index_pairs = pairs
+        splits = [(train.subset(torch.as_tensor(tr)), train.subset(torch.as_tensor(te))) for tr, te in pairs]
+        protocol = {"type": "grouped-cv", "folds": folds, "group_by": "scene", "seed": seed,
+                    "n_cells": len(train), "n_groups": len(set(train.groups))}
+    cache = None
+    if setup.homogeneous and test is None:
+        # Every fold scales each scene to its training reference mean r. For a
+        # descriptor with D(a x) = a^p D(x) that multiplies all descriptors of
+        # the fold by r^p and all intensities by r: k-NN rankings, the
+        # standardised SVM and learned thresholds are unchanged, so one pass
+        # on scenes normalised to mean 1 serves every fold exactly; only the
+        # intensities (for fixed thresholds) are rescaled per fold.
+        unit = _normalise(train, 1.0, setup.intensity_normalization)
+        t0 = time.perf_counter()
+        desc = setup.descriptor_factory()
+        d_all = describe_cells(desc, unit.cells, setup.chunk_size)
+        timings["describe_s"] = time.perf_counter() - t0
+        timings["described"] = len(unit)
+        cache = (d_all, unit.intensities)
+    for (tr, te), (tr_idx, te_idx) in tqdm(list(zip(splits, index_pairs)), desc="eval splits",
+                                         disable=None if progress is None else not progress):
+        cached = None
+        if cache is not None:
+            ti, si = torch.as_tensor(tr_idx), torch.as_tensor(te_idx)
+            cached = (cache[0][ti], cache[0][si], cache[1][ti], cache[1][si])
+        for name, (yt, yp) in _run_split(tr, te, setup, seed, timings, cached).items():
+            conf[name] += confusion_matrix(yt, yp, len(classes))
+    n_test = int(sum(len(te) for _, te in splits))
+    methods = {}
+    for name in setup.methods:
+        secs = timings.get("predict_s", {}).get(name)
+        methods[name] = summarize(conf[name], classes, secs)
+    result = {
+        "descriptor": setup.descriptor_name,
+        "classes": classes,
+        "protocol": protocol,
+        "methods": methods,
+        "k": setup.k,
+        "it_rules": [list(r) for r in setup.it_rules],
+        "intensity_normalization": setup.intensity_normalization,
+        "svm": {"kernel": setup.svm_kernel, "C": setup.svm_C},
+        "descriptor_cells_per_s": (timings["described"] / timings["describe_s"]) if timings.get("describe_s") else None,
+        "n_test_total": n_test,
+    }
+    if "thresholds" in timings:
+        result["it_thresholds"] = timings["thresholds"]
+    if "chosen_k" in timings:
+        result["chosen_k"] = timings["chosen_k"]
+    result.update(setup.extra)
+    return result
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.1f}%"
+
+
+def markdown_table(metrics: dict, title: str | None = None) -> str:
+    """Thesis table 14-17 shape: one row per class, then average and minimum;
+    one column per method."""
+    classes = metrics["classes"]
+    methods = list(metrics["methods"])
+    lines = []
+    if title:
+        lines += [f"### {title}", ""]
+    lines.append("| Terrain type | " + " | ".join(methods) + " |")
+    lines.append("|---|" + "---|" * len(methods))
+    for c in classes:
+        lines.append(f"| {c} | " + " | ".join(_pct(metrics["methods"][m]["per_class"][c]) for m in methods) + " |")
+    for key in ("average", "minimum"):
+        lines.append(f"| **{key}** | " + " | ".join(_pct(metrics["methods"][m][key]) for m in methods) + " |")
+    rates = [metrics["methods"][m].get("cells_per_s") for m in methods]
+    lines.append("| cells/s (classifier) | " + " | ".join("-" if r is None else f"{r:,.0f}" for r in rates) + " |")
+    n = metrics["methods"][methods[0]]["n_test"] if methods else {}
+    lines += ["", "Test cells per class: " + ", ".join(f"{c} {n.get(c, 0)}" for c in classes) + "."]
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(metrics: dict, out_dir: str | Path, config_dict: dict | None = None) -> Path:
+    """Write metrics.json, table.md, table.csv, confusion PNGs and TensorBoard logs."""
+    from asas_torch.viz.confusion import confusion_figure, save_confusion_png
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=2))
+    proto = metrics.get("protocol", {})
+    desc = f"{metrics.get('descriptor') or 'descriptor'}, {proto.get('type', '')}"
+    if proto.get("type") == "grouped-cv":
+        desc += f" ({proto['folds']} folds by {proto['group_by']}, {proto['n_groups']} groups)"
+    (out / "table.md").write_text(markdown_table(metrics, f"Per-class accuracy: {desc}"))
+    import csv
+
+    with open(out / "table.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["method"] + [f"acc_{c}" for c in metrics["classes"]] + ["average", "minimum", "cells_per_s"])
+        for name, m in metrics["methods"].items():
+            w.writerow([name] + [m["per_class"][c] for c in metrics["classes"]]
+                       + [m["average"], m["minimum"], m["cells_per_s"]])
+    for name, m in metrics["methods"].items():
+        save_confusion_png(out / f"confusion_{name}.png", m["confusion"], metrics["classes"],
+                           f"{metrics.get('descriptor', '')} {name}: avg {_pct(m['average'])}")
+    if config_dict is not None:
+        import yaml
+
+        (out / "config.yaml").write_text(yaml.safe_dump(config_dict, sort_keys=False))
+    try:
+        from torch.utils.tensorboard import SummaryWriter
+    except ImportError:  # tensorboard is a declared dependency; keep going if absent
+        return out
+    import matplotlib.pyplot as plt
+
+    writer = SummaryWriter(log_dir=str(out / "tensorboard"))
+    for i, (name, m) in enumerate(metrics["methods"].items()):
+        for key in ("average", "minimum"):
+            if m[key] is not None:
+                writer.add_scalar(f"{name}/{key}", m[key], 0)
+        for c, a in m["per_class"].items():
+            if a is not None:
+                writer.add_scalar(f"{name}/accuracy_{c}", a, 0)
+        fig = confusion_figure(m["confusion"], metrics["classes"], name)
+        writer.add_figure(f"confusion/{name}", fig, 0)
+        plt.close(fig)
+    writer.add_text("table", markdown_table(metrics), 0)
+    writer.close()
+    return out
+
+
+def cross_validate(cells, descriptor_config, classes=None, methods=REQUIRED_METHODS, folds: int = 5, seed: int = 0,
+                   k: int = 15, it_rules=(("gravel", "bedrock", None),), intensity_normalization: str = "none",
+                   adaptive_rule: str = "loo", svm_kernel: str = "linear", svm_C: float = 3.0,
+                   test=None) -> dict:
+    """:func:`evaluate` for a descriptor config (dict or DescriptorConfig):
+    the one-call form the sweep scripts use. HOG and GIST use the exact
+    one-pass shortcut (``homogeneous``); textons are refitted per fold."""
+    from asas_torch.descriptors.registry import build_descriptor
+
+    cfg = dict(descriptor_config) if isinstance(descriptor_config, dict) else dataclasses.asdict(descriptor_config)
+    setup = EvalSetup(
+        descriptor_factory=lambda: build_descriptor(cfg), classes=list(classes or cells.classes), k=k,
+        it_rules=it_rules, intensity_normalization=intensity_normalization, svm_kernel=svm_kernel, svm_C=svm_C,
+        methods=methods, descriptor_name=cfg.get("name", ""), adaptive_rule=adaptive_rule,
+        homogeneous=cfg.get("name") in ("hog", "gist"),
+    )
+    return evaluate(cells, setup, test=test, folds=folds, seed=seed, progress=False)

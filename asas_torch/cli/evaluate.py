@@ -1,0 +1,81 @@
+"""``asas eval``: NN, k-NN, k-NN+IT (fixed, adaptive) and SVM on labelled cells."""
+
+from __future__ import annotations
+
+import argparse
+
+from asas_torch.cli import CLIError, add_config_options, resolve_config
+from asas_torch.cli.library import _classes
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser("eval", help="train/test or grouped cross-validation of the classifiers on labelled cells")
+    add_config_options(p)
+    p.add_argument("--train", required=True, metavar="CELLS_DIR", help="labelled cells <root>/<class>/*.png")
+    p.add_argument("--test", metavar="CELLS_DIR", help="held-out cells (default: cross-validate --train)")
+    p.add_argument("--folds", type=int, default=5, help="grouped folds without --test (default 5)")
+    p.add_argument("--group-by", default="scene", choices=["scene"],
+                   help="grouping for the folds: the manifest's scene column (or the file-name scene)")
+    p.add_argument("--descriptor", choices=["hog", "gist", "textons"], help="descriptor (default: the config's)")
+    p.add_argument("--classes", help="comma-separated classes (default: the config's); other folders are ignored")
+    p.add_argument("--methods", help="comma-separated subset of: nn,knn,knn_it_fixed,knn_it_adaptive,svm,"
+                                     "knn_cv,svm_it_adaptive (default: the first five)")
+    p.add_argument("--seed", type=int, default=0, help="fold assignment seed")
+    p.add_argument("--out", required=True, help="output folder (metrics.json, table.md, PNGs, tensorboard/)")
+    p.set_defaults(func=run)
+
+
+def _load_test(root: str, classes: list[str]):
+    """Test cells in the training class order; a class whose folder is
+    missing or empty simply has no test cells (its accuracy is null)."""
+    import dataclasses
+    from pathlib import Path
+
+    import torch
+
+    from asas_torch.data.cells import CELL_SUFFIXES, load_cell_folder
+
+    base = Path(root)
+    present = [c for c in classes if (base / c).is_dir()
+               and any(p.suffix.lower() in CELL_SUFFIXES for p in (base / c).iterdir())]
+    if not present:
+        raise CLIError(f"--test {root}: none of the classes {', '.join(classes)} has a folder with images")
+    cells = load_cell_folder(base, classes=present)
+    remap = torch.tensor([classes.index(c) for c in present], dtype=torch.int64)
+    return dataclasses.replace(cells, labels=remap[cells.labels], classes=list(classes))
+
+
+def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from asas_torch.classify.evaluate import ALL_METHODS, REQUIRED_METHODS, EvalSetup, evaluate, write_outputs
+    from asas_torch.classify.thresholding import THESIS_JPL_THRESHOLD
+    from asas_torch.config import to_dict
+    from asas_torch.data.cells import load_cell_folder
+    from asas_torch.descriptors.registry import build_descriptor
+
+    cfg = resolve_config(args)
+    dcfg = cfg.descriptor if not args.descriptor else dataclasses.replace(cfg.descriptor, name=args.descriptor)
+    cfg = dataclasses.replace(cfg, descriptor=dcfg)
+    classes = _classes(args.classes) or list(cfg.classifier.classes)
+    methods = tuple(m.strip() for m in args.methods.split(",")) if args.methods else REQUIRED_METHODS
+    bad = [m for m in methods if m not in ALL_METHODS]
+    if bad:
+        raise CLIError(f"--methods: {', '.join(bad)} unknown; allowed: {', '.join(ALL_METHODS)}")
+    train = load_cell_folder(args.train, classes=classes)
+    test = _load_test(args.test, classes) if args.test else None
+    rules = [(r.source, r.target, THESIS_JPL_THRESHOLD if r.threshold is None else r.threshold)
+             for r in cfg.classifier.it_rules]
+    setup = EvalSetup(
+        descriptor_factory=lambda: build_descriptor(dcfg),
+        classes=classes, k=cfg.classifier.k, it_rules=rules,
+        intensity_normalization=cfg.preprocess.intensity_normalization,
+        svm_kernel=cfg.classifier.svm_kernel, svm_C=cfg.classifier.svm_C, methods=methods,
+        chunk_size=dcfg.chunk_size, descriptor_name=dcfg.name, adaptive_rule=cfg.classifier.adaptive_rule,
+        homogeneous=dcfg.name in ("hog", "gist"),
+    )
+    metrics = evaluate(train, setup, test=test, folds=args.folds, seed=args.seed)
+    out = write_outputs(metrics, args.out, to_dict(cfg))
+    print((out / "table.md").read_text())
+    print(f"asas eval: wrote {out / 'metrics.json'}, table.md, confusion_*.png, tensorboard/")
+    return 0

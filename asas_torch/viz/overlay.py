@@ -1,0 +1,86 @@
+"""Class overlays: each classified cell tinted with its class colour
+(sand red/orange, bedrock blue, gravel green, unknown black; viz/colors.py).
+Pixels outside every cell (the discarded far field, partial edge cells) stay
+as the grey image."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .colors import class_color
+
+__all__ = ["overlay_cells", "save_overlay_png", "palette"]
+
+
+def palette(classes: Sequence[str]) -> np.ndarray:
+    """``(C + 1, 3)`` uint8 colours: one per class, then "unknown" (black)."""
+    cols = [class_color(c, i) for i, c in enumerate(classes)] + [class_color("unknown")]
+    return np.asarray(cols, dtype=np.uint8)
+
+
+def overlay_cells(
+    image: np.ndarray,
+    origins: np.ndarray,
+    labels: np.ndarray,
+    cell_size: int,
+    classes: Sequence[str],
+    alpha: float = 0.45,
+) -> np.ndarray:
+    """Tint each cell of a grey image with its class colour.
+
+    Args:
+        image: ``(H, W)`` float in [0, 1] (or uint8).
+        origins: ``(n, 2)`` (row, col) of each cell's top-left pixel.
+        labels: ``(n,)`` class indices; ``-1`` (or ``len(classes)``) is unknown.
+        cell_size: cell side in pixels.
+        classes: class names (colours by name).
+        alpha: colour weight; unknown cells are painted black outright.
+
+    Returns:
+        ``(H, W, 3)`` uint8 RGB.
+
+    Example:
+        >>> img = np.full((4, 4), 0.5, np.float32)
+        >>> out = overlay_cells(img, np.array([[0, 0]]), np.array([1]), 2, ["sand", "bedrock"], alpha=1.0)
+        >>> out[0, 0].tolist(), out[3, 3].tolist()
+        ([40, 90, 230], [128, 128, 128])
+    """
+    img = np.asarray(image)
+    if img.ndim != 2:
+        raise ValueError(f"image: expected a (H, W) grey image, got shape {img.shape}")
+    grey = img if img.dtype == np.uint8 else np.clip(np.rint(img.astype(np.float32) * 255.0), 0, 255).astype(np.uint8)
+    h, w = grey.shape
+    origins = np.asarray(origins, dtype=np.int64).reshape(-1, 2)
+    labels = np.asarray(labels, dtype=np.int64).reshape(-1)
+    if origins.shape[0] != labels.shape[0]:
+        raise ValueError(f"labels: {labels.shape[0]} labels for {origins.shape[0]} cells")
+    n_cls = len(classes)
+    pal = palette(classes).astype(np.float32)
+    lab = np.where((labels < 0) | (labels >= n_cls), n_cls, labels)
+    # Per-pixel label map at cell resolution, then one vectorised blend.
+    label_map = np.full((h, w), -1, dtype=np.int64)
+    for (r, c), l in zip(origins, lab):
+        label_map[r : r + cell_size, c : c + cell_size] = l
+    out = np.repeat(grey[:, :, None], 3, axis=2)
+    covered = label_map >= 0
+    if covered.any():
+        col = pal[label_map[covered]]
+        base = out[covered].astype(np.float32)
+        weight = np.where(label_map[covered] == n_cls, 1.0, alpha)[:, None]
+        out[covered] = np.clip(np.rint(base * (1 - weight) + col * weight), 0, 255).astype(np.uint8)
+    return out
+
+
+def save_overlay_png(path: str | Path, rgb: np.ndarray, compress_level: int = 1) -> Path:
+    """Write an RGB overlay (fast zlib level by default: archives are large)."""
+    from PIL import Image
+
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.png")
+    Image.fromarray(np.ascontiguousarray(rgb)).save(tmp, compress_level=compress_level)
+    tmp.replace(path)
+    return path

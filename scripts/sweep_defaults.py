@@ -1,0 +1,169 @@
+"""Choose the accuracy-relevant classification defaults by grouped
+cross-validation on the real Mars cells (SPEC.md section 1, issue 4 item 5).
+
+Every number is the pooled per-class average accuracy of 5-fold
+cross-validation grouped by scene (panorama), 3 classes (sand, bedrock,
+gravel), on ``../shared/data/mars/cells``. Sweeps, in order (each one fixes
+the winner of the previous ones):
+
+1. intensity normalisation (per source image / none) x HOG histogram
+   normalisation (none / l1 / l2), all methods;
+2. k of the k-NN (1 .. 101);
+3. IT rules (which class pairs, fixed 0.56 vs adaptive loo / youden);
+4. SVM kernel x C.
+
+Writes ``OUT/sweep_defaults.md`` and ``OUT/sweep_defaults.json``.
+
+Usage:
+    python scripts/sweep_defaults.py [--data ../shared/data/mars] [--out docs/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+CLASSES = ["sand", "bedrock", "gravel"]
+
+
+def pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.1f}"
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--data", default=str(ROOT.parent / "shared" / "data" / "mars"),
+                    help="the Mars development set (default ../shared/data/mars beside the project)")
+    ap.add_argument("--out", default=str(ROOT / "docs" / "results"))
+    ap.add_argument("--folds", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+
+    from asas_torch.classify.evaluate import REQUIRED_METHODS, cross_validate
+    from asas_torch.data.cells import load_cell_folder
+
+    cells_dir = Path(args.data) / "cells"
+    if not cells_dir.is_dir():
+        print(f"sweep_defaults: {cells_dir} not found", file=sys.stderr)
+        return 2
+    cells = load_cell_folder(cells_dir, classes=CLASSES)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    results: dict = {"data": "../shared/data/mars/cells", "classes": CLASSES, "folds": args.folds,
+                     "seed": args.seed, "n_cells": len(cells), "counts": cells.counts(),
+                     "n_scenes": len(set(cells.groups))}
+    md = [f"# Defaults chosen by grouped cross-validation on the Mars cells", "",
+          f"{len(cells)} cells ({', '.join(f'{c} {n}' for c, n in cells.counts().items())}) from "
+          f"{results['n_scenes']} panoramas; {args.folds}-fold cross-validation grouped by scene "
+          f"(seed {args.seed}); pooled per-class average accuracy (%), minimum in brackets. "
+          f"Command: `python scripts/sweep_defaults.py`.", ""]
+    t_start = time.perf_counter()
+    kw = dict(folds=args.folds, seed=args.seed)
+
+    # 1. normalisations
+    md += ["## 1. Intensity normalisation x HOG histogram normalisation (k = 25, IT gravel->bedrock)", "",
+           "| intensity norm. | HOG norm. | " + " | ".join(REQUIRED_METHODS) + " |",
+           "|---|---|" + "---|" * len(REQUIRED_METHODS)]
+    sweep1 = []
+    for inorm in ("image", "none"):
+        for hnorm in ("none", "l1", "l2"):
+            m = cross_validate(cells, {"name": "hog", "normalize": hnorm}, CLASSES, intensity_normalization=inorm, **kw)
+            row = {"intensity_normalization": inorm, "normalize": hnorm,
+                   **{k: (v["average"], v["minimum"]) for k, v in m["methods"].items()}}
+            sweep1.append(row)
+            md.append(f"| {inorm} | {hnorm} | " + " | ".join(
+                f"{pct(m['methods'][k]['average'])} ({pct(m['methods'][k]['minimum'])})" for k in REQUIRED_METHODS) + " |")
+            print(f"[1] {inorm} {hnorm}: " + ", ".join(f"{k} {pct(v['average'])}" for k, v in m["methods"].items()))
+    # Winner: best mean over the k-NN family (the default classifier), SVM as tie-break.
+    def score(r):
+        return (r["knn_it_adaptive"][0] + r["knn"][0]) / 2
+    best1 = max(sweep1, key=score)
+    inorm, hnorm = best1["intensity_normalization"], best1["normalize"]
+    results["sweep_normalisation"] = sweep1
+    md += ["", f"Chosen: intensity normalisation **{inorm}**, HOG normalisation **{hnorm}** "
+               f"(best mean of k-NN and k-NN+IT adaptive).", ""]
+    hog = {"name": "hog", "normalize": hnorm}
+
+    # 2. k
+    ks = (1, 3, 5, 9, 15, 25, 35, 51, 75, 101)
+    md += ["## 2. k of the k-NN (no IT)", "", "| k | " + " | ".join(map(str, ks)) + " |",
+           "|---|" + "---|" * len(ks)]
+    ks_avg, ks_min = {}, {}
+    for k in ks:
+        m = cross_validate(cells, hog, CLASSES, methods=("knn",), k=k, intensity_normalization=inorm, **kw)
+        ks_avg[k], ks_min[k] = m["methods"]["knn"]["average"], m["methods"]["knn"]["minimum"]
+        print(f"[2] k={k}: {pct(ks_avg[k])}")
+    md.append("| average | " + " | ".join(pct(ks_avg[k]) for k in ks) + " |")
+    md.append("| minimum | " + " | ".join(pct(ks_min[k]) for k in ks) + " |")
+    best_k = max(ks, key=lambda k: (round(ks_avg[k], 3), -k))
+    results["sweep_k"] = {"average": ks_avg, "minimum": ks_min, "chosen": best_k}
+    md += ["", f"Chosen: **k = {best_k}** (best average, rounded to 0.1 points; ties to the smaller k).", ""]
+
+    # 3. IT rules
+    rule_sets = {
+        "none": [],
+        "gravel->bedrock": [("gravel", "bedrock", None)],
+        "sand->bedrock": [("sand", "bedrock", None)],
+        "gravel->sand": [("gravel", "sand", None)],
+        "sand->gravel": [("sand", "gravel", None)],
+        "bedrock->sand": [("bedrock", "sand", None)],
+        "bedrock->gravel": [("bedrock", "gravel", None)],
+        "gravel->bedrock + sand->bedrock": [("gravel", "bedrock", None), ("sand", "bedrock", None)],
+    }
+    md += ["## 3. Intensity-thresholding rules (k-NN, k as chosen)", "",
+           "| rules | fixed (0.56) | adaptive loo | adaptive youden | thresholds learned (loo, per fold) |",
+           "|---|---|---|---|---|"]
+    sweep3 = {}
+    for name, rules in rule_sets.items():
+        row = {}
+        thr = "-"
+        for rule in ("loo", "youden"):
+            m = cross_validate(cells, hog, CLASSES, methods=("knn_it_fixed", "knn_it_adaptive"), k=best_k,
+                               it_rules=rules, intensity_normalization=inorm, adaptive_rule=rule, **kw)
+            row["fixed"] = m["methods"]["knn_it_fixed"]["average"]
+            row[rule] = m["methods"]["knn_it_adaptive"]["average"]
+            if rule == "loo" and rules:
+                thr = "; ".join(", ".join("inf" if t == float("inf") else f"{t:.3f}" for t in fold)
+                                for fold in m.get("it_thresholds", {}).get("knn_it_adaptive", []))
+        sweep3[name] = row
+        md.append(f"| {name} | {pct(row['fixed'])} | {pct(row['loo'])} | {pct(row['youden'])} | {thr} |")
+        print(f"[3] {name}: {row}")
+    best_rules = max(sweep3, key=lambda n: (round(sweep3[n]["loo"], 3), -len(rule_sets[n])))
+    results["sweep_it"] = {"scores": sweep3, "chosen": best_rules}
+    md += ["", f"Chosen (adaptive loo): **{best_rules}**.", ""]
+
+    # 4. SVM
+    md += ["## 4. SVM kernel x C (standardised descriptors, balanced class weights)", "",
+           "| kernel | C=0.3 | C=1 | C=3 | C=10 |", "|---|---|---|---|---|"]
+    sweep4 = {}
+    for kernel in ("rbf", "linear", "poly"):
+        row = {}
+        for C in (0.3, 1.0, 3.0, 10.0):
+            m = cross_validate(cells, hog, CLASSES, methods=("svm",), intensity_normalization=inorm,
+                               svm_kernel=kernel, svm_C=C, **kw)
+            row[C] = m["methods"]["svm"]["average"]
+            print(f"[4] {kernel} C={C}: {pct(row[C])}")
+        sweep4[kernel] = row
+        md.append(f"| {kernel} | " + " | ".join(pct(row[C]) for C in (0.3, 1.0, 3.0, 10.0)) + " |")
+    best_svm = max(((k, C) for k in sweep4 for C in sweep4[k]), key=lambda kc: sweep4[kc[0]][kc[1]])
+    results["sweep_svm"] = {"scores": {k: {str(C): v for C, v in r.items()} for k, r in sweep4.items()},
+                            "chosen": list(best_svm)}
+    md += ["", f"Chosen: **{best_svm[0]}, C = {best_svm[1]:g}**.", ""]
+    results["chosen"] = {"intensity_normalization": inorm, "hog_normalize": hnorm, "k": best_k,
+                         "it_rules": best_rules, "svm_kernel": best_svm[0], "svm_C": best_svm[1]}
+    results["seconds"] = time.perf_counter() - t_start
+    md += [f"Total time {results['seconds'] / 60:.1f} min on a shared 2-core machine."]
+    (out / "sweep_defaults.md").write_text("\n".join(md) + "\n")
+    (out / "sweep_defaults.json").write_text(json.dumps(results, indent=2, default=str))
+    print(json.dumps(results["chosen"]))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

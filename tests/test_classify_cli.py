@@ -1,0 +1,162 @@
+"""`asas library build`, `asas eval` and `asas classify` end to end on small
+synthetic data; the real-Mars smoke test skips when the data is absent."""
+
+import csv
+import json
+
+import pytest
+
+from asas_torch.cli import main
+
+
+@pytest.fixture(scope="module")
+def hog_library(synthetic_cells_dir, tmp_path_factory):
+    out = tmp_path_factory.mktemp("lib") / "hog.pt"
+    assert main(["library", "build", str(synthetic_cells_dir), "--descriptor", "hog",
+                 "--classes", "sand,bedrock,gravel", "-o", str(out)]) == 0
+    return out
+
+
+@pytest.fixture(scope="module")
+def archive(tmp_path_factory):
+    from asas_torch.data.synthetic import make_synthetic_archive
+
+    root = tmp_path_factory.mktemp("archive")
+    pairs = make_synthetic_archive(root / "src", 3, seed=5, size=(300, 300))
+    imgs = root / "images"
+    imgs.mkdir()
+    for img, _ in pairs:
+        (imgs / img.name).write_bytes(img.read_bytes())
+    (imgs / "corrupt.png").write_bytes(b"\x89PNG\r\n\x1a\n this is not an image")
+    return imgs
+
+
+def test_library_build_records_provenance(hog_library):
+    from asas_torch.classify.library import TerrainLibrary
+
+    lib = TerrainLibrary.load(hog_library)
+    assert lib.counts() == {"sand": 40, "bedrock": 40, "gravel": 40}
+    assert lib.descriptor_config["name"] == "hog" and lib.dim == 32
+    assert len(lib.provenance["manifest_sha256"]) == 64
+    assert 0.0 < lib.reference_mean < 1.0
+
+
+def test_eval_writes_well_formed_metrics(synthetic_cells_dir, tmp_path):
+    out = tmp_path / "eval"
+    assert main(["eval", "--train", str(synthetic_cells_dir), "--folds", "3", "--group-by", "scene",
+                 "--descriptor", "hog", "--classes", "sand,bedrock,gravel", "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["descriptor"] == "hog" and m["classes"] == ["sand", "bedrock", "gravel"]
+    assert set(m["methods"]) == {"nn", "knn", "knn_it_fixed", "knn_it_adaptive", "svm"}
+    for name, r in m["methods"].items():
+        conf = r["confusion"]
+        assert len(conf) == 3 and all(len(row) == 3 for row in conf)
+        assert sum(map(sum, conf)) == 120  # every cell tested exactly once
+        assert r["n_test"] == {"sand": 40, "bedrock": 40, "gravel": 40}
+        accs = [r["per_class"][c] for c in m["classes"]]
+        assert r["average"] == pytest.approx(sum(accs) / 3) and r["minimum"] == pytest.approx(min(accs))
+        for i, c in enumerate(m["classes"]):
+            assert r["per_class"][c] == pytest.approx(conf[i][i] / 40)
+        assert r["cells_per_s"] > 0
+    assert (out / "table.md").read_text().count("|") > 20
+    assert (out / "confusion_knn.png").stat().st_size > 1000
+    assert list((out / "tensorboard").glob("events.out.tfevents*"))
+
+
+def test_eval_class_absent_from_test_is_null(synthetic_cells_dir, tmp_path):
+    # A test folder without gravel: gravel's accuracy is null and not averaged.
+    import shutil
+
+    test = tmp_path / "test"
+    for c in ("sand", "bedrock"):
+        shutil.copytree(synthetic_cells_dir / c, test / c)
+    out = tmp_path / "eval"
+    assert main(["eval", "--train", str(synthetic_cells_dir), "--test", str(test), "--descriptor", "hog",
+                 "--classes", "sand,bedrock,gravel", "--methods", "nn,knn,svm", "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["classes"] == ["sand", "bedrock", "gravel"]
+    for r in m["methods"].values():
+        assert r["n_test"] == {"sand": 40, "bedrock": 40, "gravel": 0}
+        assert r["per_class"]["gravel"] is None
+        assert r["average"] == pytest.approx((r["per_class"]["sand"] + r["per_class"]["bedrock"]) / 2)
+        assert r["minimum"] == pytest.approx(min(r["per_class"]["sand"], r["per_class"]["bedrock"]))
+        assert sum(map(sum, r["confusion"])) == 80
+
+
+def test_classify_skips_corrupt_file_and_resumes(hog_library, archive, tmp_path, capsys):
+    out = tmp_path / "cls"
+    with pytest.warns(UserWarning, match="corrupt.png"):
+        assert main(["classify", str(archive), "--library", str(hog_library), "--out", str(out)]) == 0
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["images"] == 3 and summary["cells"] == 3 * 18  # 300x300: 180 rows kept -> 3x6 cells
+    assert [s["path"].endswith("corrupt.png") for s in summary["skipped"]] == [True]
+    with open(out / "skipped.csv") as f:
+        assert "corrupt.png" in f.read()
+    with open(out / "cells.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) == 54 and {r["label"] for r in rows} <= {"sand", "bedrock", "gravel"}
+    assert all(0.0 < float(r["confidence"]) <= 1.0 for r in rows)
+    assert len(list((out / "overlays").glob("*.png"))) == 3
+    assert abs(sum(summary["class_share"].values()) - 1.0) < 1e-6
+    # Resume: nothing done twice; an interrupted image's rows are dropped and redone.
+    done = (out / "done.txt").read_text().splitlines()
+    (out / "done.txt").write_text("\n".join(done[:2]) + "\n")
+    with pytest.warns(UserWarning):
+        assert main(["classify", str(archive), "--library", str(hog_library), "--out", str(out)]) == 0
+    again = json.loads((out / "summary.json").read_text())
+    assert again["images"] == 1 and again["already_done"] == 2
+    with open(out / "cells.csv", newline="") as f:
+        rows2 = list(csv.DictReader(f))
+    assert len(rows2) == 54
+    assert sorted(map(tuple, (r.values() for r in rows2))) == sorted(map(tuple, (r.values() for r in rows)))
+
+
+def test_classify_with_workers_matches_in_process(hog_library, archive, tmp_path):
+    from asas_torch.classify.batch import classify_archive
+    from asas_torch.classify.library import TerrainLibrary
+
+    lib = TerrainLibrary.load(hog_library)
+    with pytest.warns(UserWarning, match="corrupt.png"):
+        a = classify_archive(archive, lib, tmp_path / "a", progress=False)
+    with pytest.warns(UserWarning, match="corrupt.png"):
+        b = classify_archive(archive, lib, tmp_path / "b", num_workers=2, batch_cells=20, progress=False)
+    assert (a.images, a.cells, len(a.skipped)) == (b.images, b.cells, len(b.skipped)) == (3, 54, 1)
+    rows = [sorted((tmp_path / d / "cells.csv").read_text().splitlines()) for d in ("a", "b")]
+    assert rows[0] == rows[1]
+    assert sorted(p.name for p in (tmp_path / "b" / "overlays").glob("*.png")) == sorted(
+        p.name for p in (tmp_path / "a" / "overlays").glob("*.png"))
+
+
+def test_classify_refuses_missing_library(archive, tmp_path, capsys):
+    assert main(["classify", str(archive), "--library", str(tmp_path / "nope.pt"), "--out", str(tmp_path)]) == 2
+    assert "library file not found" in capsys.readouterr().err
+
+
+def test_real_mars_hog_library_smoke(mars_root, tmp_path):
+    from asas_torch.classify.build import build_library
+
+    lib = build_library(mars_root / "cells", ["sand", "bedrock", "gravel"], progress=False)
+    assert lib.counts() == {"sand": 576, "bedrock": 1200, "gravel": 1200}
+    assert len(lib.provenance["manifest_sha256"]) == 64
+
+
+def test_demo_steps_build_classify_and_score(synthetic_cells_dir, tmp_path):
+    from pathlib import Path
+
+    from asas_torch.classify.demo_steps import build_library, classify_archive
+    from asas_torch.cli.demo import DemoContext
+    from asas_torch.config import Config
+    from asas_torch.data.synthetic import make_synthetic_archive
+
+    pairs = make_synthetic_archive(tmp_path / "arc", 2, seed=7, size=(300, 300))
+    ctx = DemoContext(out=tmp_path / "demo", config=Config(), quick=True)
+    ctx.out.mkdir()
+    ctx.results.update(cells_dir=Path(synthetic_cells_dir), archive_images=[p[0] for p in pairs],
+                       archive_masks=[p[1] for p in pairs])
+    build_library(ctx)
+    classify_archive(ctx)
+    assert (ctx.out / "library_hog.pt").is_file()
+    table = (ctx.out / "classified" / "accuracy.md").read_text()
+    avg = float(table.split("**average** | ")[1].split("%")[0])
+    assert avg > 70.0  # synthetic textures are easy: the demo measures ~99%
+    assert len(list((ctx.out / "classified" / "overlays").glob("*.png"))) == 2

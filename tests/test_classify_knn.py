@@ -1,0 +1,183 @@
+"""k-NN search and voting, IT, grouped k selection, SVM, metrics."""
+
+import numpy as np
+import pytest
+import torch
+
+from asas_torch.classify.knn import KNNClassifier, knn_search, loo_neighbors, vote
+from asas_torch.classify.metrics import confusion_matrix, per_class_accuracy, summarize
+from asas_torch.classify.selection import grouped_folds, select_k
+from asas_torch.classify.svm import SVMClassifier
+from asas_torch.classify.thresholding import (
+    IntensityThresholder,
+    apply_rules,
+    learn_threshold,
+    learn_threshold_from_predictions,
+)
+
+
+class TestKNNSearch:
+    def test_hand_made_neighbours(self):
+        lib = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 2.0], [5.0, 5.0]])
+        d, i = knn_search(torch.tensor([[0.9, 0.1]]), lib, k=3)
+        assert i.tolist() == [[1, 0, 2]]
+        expected = [np.hypot(0.1, 0.1), np.hypot(0.9, 0.1), np.hypot(0.9, 1.9)]
+        np.testing.assert_allclose(d[0].numpy(), expected, rtol=1e-5)
+
+    @pytest.mark.parametrize("n,chunk", [(40, 7), (2000, 333)])  # plain topk path and two-stage path
+    def test_matches_sklearn_neighbours(self, n, chunk):
+        from sklearn.neighbors import NearestNeighbors
+
+        rng = np.random.default_rng(n)
+        lib = rng.standard_normal((n, 32)).astype(np.float32)
+        q = rng.standard_normal((500, 32)).astype(np.float32)
+        k = min(25, n)
+        d, i = knn_search(torch.from_numpy(q), torch.from_numpy(lib), k, chunk_size=chunk)
+        sd, si = NearestNeighbors(n_neighbors=k, algorithm="brute").fit(lib).kneighbors(q)
+        assert (i.numpy() == si).mean() > 0.999
+        np.testing.assert_allclose(d.numpy(), sd, atol=1e-4)
+
+    def test_chunk_size_does_not_change_result(self):
+        g = torch.Generator().manual_seed(0)
+        lib, q = torch.randn(1500, 8, generator=g), torch.randn(300, 8, generator=g)
+        a = knn_search(q, lib, 25, chunk_size=1)[1]
+        b = knn_search(q, lib, 25, chunk_size=10_000)[1]
+        assert torch.equal(a, b)
+
+    def test_errors(self):
+        with pytest.raises(ValueError, match="k: must be between 1 and the library size 3"):
+            knn_search(torch.zeros(1, 2), torch.zeros(3, 2), k=4)
+        with pytest.raises(ValueError, match="expected 2 columns"):
+            knn_search(torch.zeros(1, 3), torch.zeros(3, 2), k=1)
+
+
+class TestVote:
+    def test_majority_and_share(self):
+        pred, share = vote(torch.tensor([[0, 1, 1, 2, 1]]), 3)
+        assert pred.tolist() == [1]
+        np.testing.assert_allclose(share[0].numpy(), [0.2, 0.6, 0.2])
+
+    def test_tie_goes_to_nearer_neighbour(self):
+        # 2-2 tie between classes 0 and 2; class 2 owns the nearest neighbour.
+        assert vote(torch.tensor([[2, 0, 0, 2]]), 3)[0].tolist() == [2]
+        assert vote(torch.tensor([[0, 2, 2, 0, 1]]), 3)[0].tolist() == [0]
+
+    def test_classifier_votes_and_confidence(self):
+        # Library on a line: three class-0 points near 0, two class-1 points near 10.
+        X = torch.tensor([[0.0], [0.5], [1.0], [10.0], [10.5]])
+        y = torch.tensor([0, 0, 0, 1, 1])
+        clf = KNNClassifier(k=3).fit(X, y)
+        pred, conf = clf.predict_with_confidence(torch.tensor([[9.0], [0.2]]))
+        assert pred.tolist() == [1, 0]
+        np.testing.assert_allclose(conf.numpy(), [2 / 3, 1.0])
+        np.testing.assert_allclose(clf.predict_proba(torch.tensor([[9.0]])).numpy(), [[1 / 3, 2 / 3]])
+        assert KNNClassifier(k=1).fit(X, y).predict(torch.tensor([[4.0]])).tolist() == [0]
+
+    def test_same_predictions_as_sklearn(self):
+        from sklearn.neighbors import KNeighborsClassifier
+
+        rng = np.random.default_rng(1)
+        X = rng.standard_normal((600, 32)).astype(np.float32)
+        y = rng.integers(0, 3, 600)
+        q = rng.standard_normal((400, 32)).astype(np.float32)
+        ours = KNNClassifier(k=25).fit(X, y, 3)
+        ref = KNeighborsClassifier(25, algorithm="brute").fit(X, y)
+        p_ours, p_ref = ours.predict(q), ref.predict(q)
+        proba = ref.predict_proba(q)
+        # scikit-learn breaks vote ties by the lower class index, we by the
+        # nearer neighbour: compare where the top vote is unique.
+        top = np.sort(proba, 1)
+        untied = top[:, -1] > top[:, -2]
+        assert untied.sum() > 300
+        assert (p_ours[untied] == p_ref[untied]).all()
+        np.testing.assert_allclose(ours.predict_proba(q), proba, atol=1e-6)
+        assert isinstance(p_ours, np.ndarray)
+
+    def test_loo_neighbours_skip_self_and_group(self):
+        X = torch.tensor([[0.0], [0.1], [0.2], [5.0]])
+        assert loo_neighbors(X, 1)[:, 0].tolist() == [1, 0, 1, 2]
+        groups = torch.tensor([0, 0, 1, 1])
+        assert loo_neighbors(X, 1, groups)[:, 0].tolist() == [2, 2, 1, 1]
+
+
+class TestIntensityThresholding:
+    def test_fixed_rule_on_hand_made_intensities(self):
+        pred = torch.tensor([2, 2, 2, 0, 1])  # 0 sand, 1 bedrock, 2 gravel
+        inten = torch.tensor([0.70, 0.50, 0.57, 0.90, 0.10])
+        out = IntensityThresholder([(2, 1, 0.56)], "fixed").fit(inten, pred).transform(pred, inten)
+        assert out.tolist() == [1, 2, 1, 0, 1]
+
+    def test_fixed_none_means_thesis_value(self):
+        it = IntensityThresholder([(2, 1, None)], "fixed").fit(torch.zeros(1), torch.zeros(1, dtype=torch.long))
+        assert it.thresholds_ == [pytest.approx(1400 / 2500)]
+
+    def test_rules_do_not_chain(self):
+        out = apply_rules(torch.tensor([0, 1]), torch.tensor([0.9, 0.9]), [(0, 1, 0.5), (1, 2, 0.5)])
+        assert out.tolist() == [1, 2]
+
+    def test_youden_threshold(self):
+        assert learn_threshold([0.1, 0.2, 0.3, 0.6, 0.7], [0, 0, 0, 1, 1], 0, 1) == pytest.approx(0.45)
+        assert learn_threshold([0.6, 0.7, 0.1], [0, 0, 1], 0, 1) == float("inf")  # target darker
+
+    def test_loo_threshold_gain(self):
+        # Predicted source (0): true labels by intensity 0.9 t, 0.8 t, 0.7 s, 0.6 t, 0.2 s.
+        x = [0.9, 0.8, 0.7, 0.6, 0.2]
+        y = [1, 1, 0, 1, 0]
+        p = [0, 0, 0, 0, 0]
+        # n_t = 3, n_s = 2: prefix gains 1/3, 2/3, 1/6, 1/2, 0 -> best after 0.8.
+        assert learn_threshold_from_predictions(x, y, p, 0, 1) == pytest.approx(0.75)
+        assert learn_threshold_from_predictions([0.9, 0.2], [0, 1], [0, 0], 0, 1) == float("inf")
+
+    def test_adaptive_moves_with_the_library(self):
+        it = IntensityThresholder([(0, 1, None)], "adaptive", "youden")
+        t1 = it.fit(torch.tensor([0.2, 0.3, 0.6, 0.7]), torch.tensor([0, 0, 1, 1])).thresholds_[0]
+        t2 = it.fit(torch.tensor([0.2, 0.3, 0.8, 0.9]), torch.tensor([0, 0, 1, 1])).thresholds_[0]
+        assert t1 == pytest.approx(0.45) and t2 == pytest.approx(0.55)
+
+
+class TestSelectionAndMetrics:
+    def test_grouped_folds_keep_groups_whole(self):
+        groups = [f"g{i // 10}" for i in range(100)]
+        labels = np.arange(100) % 3
+        folds = grouped_folds(groups, labels, 5)
+        seen = []
+        for tr, te in folds:
+            assert not {groups[i] for i in tr} & {groups[i] for i in te}
+            seen.extend(te.tolist())
+        assert sorted(seen) == list(range(100))
+        with pytest.raises(ValueError, match="at least 5 groups"):
+            grouped_folds(["a", "b"], [0, 1], 5)
+
+    def test_select_k_prefers_large_k_on_noisy_labels(self):
+        rng = np.random.default_rng(0)
+        n = 600
+        y = rng.integers(0, 2, n)
+        X = (y[:, None] * 1.0 + rng.normal(0, 0.8, (n, 2))).astype(np.float32)
+        flip = rng.random(n) < 0.2  # label noise: k = 1 copies it, large k averages it out
+        y_noisy = np.where(flip, 1 - y, y)
+        groups = [f"s{i % 12}" for i in range(n)]
+        best, scores = select_k(X, y_noisy, groups, ks=(1, 25), n_splits=4)
+        assert best == 25 and scores[25] > scores[1] + 0.05
+
+    def test_metrics_with_absent_class(self):
+        c = confusion_matrix([0, 0, 1, 1, 1], [0, 1, 1, 1, 0], 3)
+        assert c.tolist() == [[1, 1, 0], [1, 2, 0], [0, 0, 0]]
+        assert per_class_accuracy(c) == [0.5, pytest.approx(2 / 3), None]
+        s = summarize(c, ["a", "b", "c"], seconds=2.0)
+        assert s["per_class"]["c"] is None
+        assert s["average"] == pytest.approx((0.5 + 2 / 3) / 2) and s["minimum"] == 0.5
+        assert s["n_test"] == {"a": 2, "b": 3, "c": 0} and s["cells_per_s"] == 2.5
+
+
+def test_svm_separates_blobs():
+    rng = np.random.default_rng(0)
+    X = np.concatenate([rng.normal(m, 0.3, (50, 4)) for m in (0, 2, 4)]).astype(np.float32)
+    y = np.repeat([0, 1, 2], 50)
+    svm = SVMClassifier().fit(torch.from_numpy(X), torch.from_numpy(y))
+    pred, conf = svm.predict_with_confidence(torch.from_numpy(X))
+    assert (pred.numpy() == y).mean() > 0.97
+    proba = svm.predict_proba(torch.from_numpy(X)).numpy()
+    np.testing.assert_allclose(proba.sum(1), 1.0, atol=1e-5)
+    assert (proba.argmax(1) == pred.numpy()).mean() > 0.95
+    with pytest.raises(ValueError, match="svm kernel"):
+        SVMClassifier(kernel="tree").fit(X, y)

@@ -1,0 +1,101 @@
+"""TerrainLibrary: FIFO eviction, save/load, config refusal, and the
+classifier's re-learning when the library changes."""
+
+import pytest
+import torch
+
+from asas_torch.classify.classifier import TerrainClassifier
+from asas_torch.classify.library import LibraryError, TerrainLibrary
+
+CLASSES = ["sand", "bedrock", "gravel"]
+
+
+def _lib(capacity=0):
+    g = torch.Generator().manual_seed(0)
+    d = torch.randn(30, 32, generator=g)
+    y = torch.arange(30) % 3
+    it = torch.rand(30, generator=g)
+    cfg = {"name": "hog", "ri": "local", "normalize": "none"}
+    return TerrainLibrary(d, y, it, CLASSES, descriptor_config=cfg, reference_mean=0.45,
+                          provenance={"manifest_sha256": "abc"}, capacity=capacity)
+
+
+def test_fifo_evicts_oldest_per_class():
+    lib = TerrainLibrary(torch.zeros(0, 2), torch.zeros(0, dtype=torch.long), torch.zeros(0), ["a", "b"], capacity=2)
+    lib.add(torch.tensor([[1.0, 0], [2.0, 0], [3.0, 0]]), [0, 0, 1], [0.1, 0.2, 0.3])
+    v = lib.version
+    lib.add(torch.tensor([[4.0, 0], [5.0, 0]]), ["a", "a"], [0.4, 0.5])
+    assert lib.version == v + 1
+    a = lib.descriptors[lib.labels == 0][:, 0].tolist()
+    assert sorted(a) == [4.0, 5.0]  # 1 and 2 (the oldest) evicted
+    assert lib.descriptors[lib.labels == 1][:, 0].tolist() == [3.0]  # other class untouched
+    lib.add(torch.tensor([[6.0, 0]]), [0], [0.6])
+    assert sorted(lib.descriptors[lib.labels == 0][:, 0].tolist()) == [5.0, 6.0]
+    lib.set_capacity(1)
+    assert lib.descriptors[lib.labels == 0][:, 0].tolist() == [6.0]
+
+
+def test_save_load_round_trip_gives_identical_predictions(tmp_path):
+    lib = _lib(capacity=20)
+    path = lib.save(tmp_path / "lib.pt")
+    back = TerrainLibrary.load(path)
+    for name in ("descriptors", "labels", "intensities", "order", "groups"):
+        assert torch.equal(getattr(lib, name), getattr(back, name))
+    assert back.classes == CLASSES and back.reference_mean == 0.45 and back.capacity == 20
+    assert back.provenance["manifest_sha256"] == "abc"
+    q = torch.randn(50, 32, generator=torch.Generator().manual_seed(1))
+    qi = torch.rand(50, generator=torch.Generator().manual_seed(2))
+    a = TerrainClassifier(lib, k=5).predict(q, qi)
+    b = TerrainClassifier(back, k=5).predict(q, qi)
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+
+
+def test_load_refuses_other_descriptor_config_and_bad_files(tmp_path):
+    path = _lib().save(tmp_path / "lib.pt")
+    TerrainLibrary.load(path, descriptor_config={"name": "hog", "ri": "local", "normalize": "none"})
+    with pytest.raises(LibraryError, match="another descriptor config.*ri"):
+        TerrainLibrary.load(path, descriptor_config={"name": "hog", "ri": "global"})
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"garbage")
+    with pytest.raises(LibraryError, match="not a readable library"):
+        TerrainLibrary.load(bad)
+    torch.save({"format": "asas-terrain-library", "format_version": 99}, tmp_path / "v99.pt")
+    with pytest.raises(LibraryError, match="format_version 99"):
+        TerrainLibrary.load(tmp_path / "v99.pt")
+    with pytest.raises(LibraryError, match="not found"):
+        TerrainLibrary.load(tmp_path / "missing.pt")
+
+
+def test_bad_library_input():
+    with pytest.raises(ValueError, match=r"labels must lie in \[0, 3\)"):
+        TerrainLibrary(torch.zeros(2, 4), torch.tensor([0, 3]), torch.zeros(2), CLASSES)
+    with pytest.raises(ValueError, match="2 descriptors but 1 labels"):
+        TerrainLibrary(torch.zeros(2, 4), torch.tensor([0]), torch.zeros(2), CLASSES)
+
+
+def test_adaptive_threshold_follows_the_fifo_library():
+    # 1-D descriptors: gravel (2) around 0, bedrock (1) around 1, so texture
+    # is ambiguous for descriptors near 0; intensities separate them.
+    d = torch.tensor([[0.0], [0.1], [0.2], [0.05], [0.15], [0.12]])
+    y = torch.tensor([2, 2, 2, 1, 1, 1])
+    inten = torch.tensor([0.30, 0.35, 0.40, 0.60, 0.65, 0.70])
+    lib = TerrainLibrary(d, y, inten, CLASSES, capacity=3)
+    clf = TerrainClassifier(lib, k=3, intensity_thresholding="adaptive", adaptive_rule="youden",
+                            it_rules=[("gravel", "bedrock", None)])
+    t1 = clf.thresholds["gravel->bedrock"]
+    assert t1 == pytest.approx(0.5)
+    # A darker bedrock site arrives: the FIFO drops the bright bedrock cells.
+    lib.add(torch.tensor([[0.1], [0.11], [0.13]]), [1, 1, 1], [0.45, 0.47, 0.50])
+    t2 = clf.thresholds["gravel->bedrock"]
+    assert t2 == pytest.approx(0.425)
+    pred, _ = clf.predict(torch.tensor([[0.1]]), torch.tensor([0.44]))
+    assert pred.tolist() == [1]  # IT now relabels a 0.44 cell; with t1 it stayed gravel
+
+
+def test_fixed_thresholding_in_classifier():
+    d = torch.tensor([[0.0], [0.1], [1.0]])
+    lib = TerrainLibrary(d, torch.tensor([2, 2, 1]), torch.tensor([0.3, 0.3, 0.8]), CLASSES)
+    clf = TerrainClassifier(lib, k=1, intensity_thresholding="fixed", it_rules=[("gravel", "bedrock", 0.5)])
+    assert clf.predict(torch.tensor([[0.05], [0.05]]), torch.tensor([0.4, 0.6]))[0].tolist() == [2, 1]
+    none = TerrainClassifier(lib, k=1, intensity_thresholding="none")
+    assert none.predict(torch.tensor([[0.05]]))[0].tolist() == [2]
