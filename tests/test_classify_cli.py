@@ -63,6 +63,21 @@ def test_eval_writes_well_formed_metrics(synthetic_cells_dir, tmp_path):
     assert list((out / "tensorboard").glob("events.out.tfevents*"))
 
 
+def test_eval_cnn_baseline_on_the_same_harness(synthetic_cells_dir, tmp_path):
+    pytest.importorskip("lightning")
+    out = tmp_path / "eval"
+    assert main(["eval", "--train", str(synthetic_cells_dir), "--test", str(synthetic_cells_dir), "--descriptor", "hog",
+                 "--classes", "sand,bedrock,gravel", "--methods", "knn,cnn", "--cnn-epochs", "3",
+                 "--out", str(out)]) == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert set(m["methods"]) == {"knn", "cnn"}
+    cnn = m["methods"]["cnn"]
+    assert sum(map(sum, cnn["confusion"])) == 120 and cnn["cells_per_s"] > 0
+    # Synthetic textures are easy; a CNN trained on them must beat chance clearly.
+    assert cnn["average"] > 0.6
+    assert m["cnn"]["epochs"] == 3 and m["cnn"]["flops_per_cell"] > 1e6
+
+
 def test_eval_class_absent_from_test_is_null(synthetic_cells_dir, tmp_path):
     # A test folder without gravel: gravel's accuracy is null and not averaged.
     import shutil

@@ -25,13 +25,27 @@ def test_defaults_are_the_thesis_choices():
     assert cfg.descriptor.scales == [1.0, 2.0, 4.0, 6.0]
     assert cfg.descriptor.n_orientations == 8
     assert cfg.descriptor.ri == "local"
-    assert cfg.classifier.k == 25
+    # k and intensity normalisation: chosen by grouped CV on the Mars cells
+    # (docs/results/sweep_defaults.md), not the thesis's 25 / per-image.
+    assert cfg.classifier.k == 15
+    assert cfg.preprocess.intensity_normalization == "none"
     assert cfg.traffic.queue_size == 20
     assert cfg.pipeline.big_grid == 3
 
 
 def test_default_yaml_equals_dataclass_defaults():
     assert to_dict(load_config(ROOT / "configs" / "default.yaml")) == to_dict(Config())
+
+
+def test_default_yaml_lists_every_field():
+    import yaml
+
+    listed = yaml.safe_load((ROOT / "configs" / "default.yaml").read_text())
+    for section, fields in to_dict(Config()).items():
+        if isinstance(fields, dict):
+            assert sorted(listed[section]) == sorted(fields), section
+        else:
+            assert section in listed
 
 
 def test_round_trip_through_dict():

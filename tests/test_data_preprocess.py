@@ -141,7 +141,8 @@ class TestPreprocessImage:
             assert torch.allclose(c.cells, torch.full_like(c.cells, 0.2))
 
     def test_default_frame(self):
-        c = preprocess_image(np.full((500, 500), 0.3, np.float32), PreprocessConfig(), 0.6)
+        cfg = PreprocessConfig(intensity_normalization="image")
+        c = preprocess_image(np.full((500, 500), 0.3, np.float32), cfg, 0.6)
         assert c.cells.shape == (60, 1, 50, 50) and c.grid_shape == [(6, 10)]
         assert c.origins[0].tolist() == [200, 0] and c.origins[-1].tolist() == [450, 450]
         assert float(c.cells.mean()) == pytest.approx(0.6, rel=1e-5)

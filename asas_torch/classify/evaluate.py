@@ -41,8 +41,9 @@ __all__ = ["EvalSetup", "evaluate", "cross_validate", "library_loo_predictions",
 
 #: Methods whose names outside checks read from metrics.json.
 REQUIRED_METHODS = ("nn", "knn", "knn_it_fixed", "knn_it_adaptive", "svm")
-#: Extra methods: k chosen by grouped CV inside each training fold, and SVM + adaptive IT.
-ALL_METHODS = REQUIRED_METHODS + ("knn_cv", "svm_it_adaptive")
+#: Extra methods: k chosen by grouped CV inside each training fold, SVM +
+#: adaptive IT, and the CNN baseline on the raw cells (cnn.py).
+ALL_METHODS = REQUIRED_METHODS + ("knn_cv", "svm_it_adaptive", "cnn")
 
 
 @dataclass
@@ -76,6 +77,8 @@ class EvalSetup:
     ks: Sequence[int] = DEFAULT_KS
     descriptor_name: str = ""
     adaptive_rule: str = "loo"
+    #: Training epochs of the ``cnn`` method.
+    cnn_epochs: int = 12
     #: The descriptor learns nothing and is positively homogeneous in the
     #: image scale (D(a x) = a^p D(x): HOG, GIST). Then it runs once on all
     #: cells and every fold reuses the result (see :func:`evaluate`).
@@ -214,6 +217,16 @@ def _run_split(train, test, setup: EvalSetup, seed: int, timings: dict,
                 loo = library_loo_predictions(d_tr, y_tr, train_n.groups, setup.k, n_classes)
             it = IntensityThresholder(rules, "adaptive", setup.adaptive_rule).fit(i_tr, y_tr, loo)
             record("svm_it_adaptive", it.transform(torch.as_tensor(svm_pred), i_te), t_svm)
+    if "cnn" in methods:
+        from .cnn import CNNClassifier
+
+        # The CNN sees the (normalised) cells themselves, not the descriptors.
+        t0 = time.perf_counter()
+        cnn = CNNClassifier(epochs=setup.cnn_epochs, seed=seed).fit(train_n.cells, y_tr, n_classes)
+        timings["cnn_fit_s"] = timings.get("cnn_fit_s", 0.0) + time.perf_counter() - t0
+        t0 = time.perf_counter()
+        record("cnn", cnn.predict(test_n.cells), time.perf_counter() - t0)
+        timings["cnn_flops_per_cell"] = cnn.flops_per_cell(int(test_n.cells.shape[-1]))
     return out
 
 
@@ -299,6 +312,9 @@ def evaluate(train, setup: EvalSetup, test=None, folds: int = 5, seed: int = 0, 
         result["it_thresholds"] = timings["thresholds"]
     if "chosen_k" in timings:
         result["chosen_k"] = timings["chosen_k"]
+    if "cnn_fit_s" in timings:
+        result["cnn"] = {"epochs": setup.cnn_epochs, "fit_s": timings["cnn_fit_s"],
+                         "flops_per_cell": timings["cnn_flops_per_cell"]}
     result.update(setup.extra)
     return result
 

@@ -19,7 +19,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--descriptor", choices=["hog", "gist", "textons"], help="descriptor (default: the config's)")
     p.add_argument("--classes", help="comma-separated classes (default: the config's); other folders are ignored")
     p.add_argument("--methods", help="comma-separated subset of: nn,knn,knn_it_fixed,knn_it_adaptive,svm,"
-                                     "knn_cv,svm_it_adaptive (default: the first five)")
+                                     "knn_cv,svm_it_adaptive,cnn (default: the first five; cnn is the "
+                                     "Lightning CNN baseline on the raw cells)")
+    p.add_argument("--cnn-epochs", type=int, default=12, help="training epochs of the cnn method (default 12)")
     p.add_argument("--seed", type=int, default=0, help="fold assignment seed")
     p.add_argument("--out", required=True, help="output folder (metrics.json, table.md, PNGs, tensorboard/)")
     p.set_defaults(func=run)
@@ -72,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         intensity_normalization=cfg.preprocess.intensity_normalization,
         svm_kernel=cfg.classifier.svm_kernel, svm_C=cfg.classifier.svm_C, methods=methods,
         chunk_size=dcfg.chunk_size, descriptor_name=dcfg.name, adaptive_rule=cfg.classifier.adaptive_rule,
-        homogeneous=dcfg.name in ("hog", "gist"),
+        homogeneous=dcfg.name in ("hog", "gist"), cnn_epochs=args.cnn_epochs,
     )
     metrics = evaluate(train, setup, test=test, folds=args.folds, seed=args.seed)
     out = write_outputs(metrics, args.out, to_dict(cfg))
