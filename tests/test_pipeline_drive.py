@@ -73,7 +73,7 @@ class TestReadLog:
 
     def test_bad_value_warns_naming_the_line_and_keeps_the_row(self, tmp_path):
         path = _write(tmp_path, "time,pitch,slip,image,row,col\n1,5,0.1,f0,0,0\n2,five,0.1,f0,0,1\n3,5,0.2,f0,0,2\n")
-        with pytest.warns(DriveLogWarning, match=r"line 3: field 'pitch': 'five' is not a number"):
+        with pytest.warns(DriveLogWarning, match=r"line 3: pitch: 'five' is not a number"):
             rows, issues, rejected = read_drive_log(path)
         assert [r.line for r in rows] == [2, 4]
         assert len(rejected) == 1 and rejected[0]["line"] == 3 and rejected[0]["pitch"] == "five"

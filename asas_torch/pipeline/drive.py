@@ -28,7 +28,6 @@ the line and returned in ``unjoined`` with their reason.
 from __future__ import annotations
 
 import csv
-import math
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -37,6 +36,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from asas_torch.pipeline.step import UNKNOWN, StepResult
+from asas_torch.traffic.logs import csv_number
 
 __all__ = [
     "DriveLogError",
@@ -119,18 +119,7 @@ def _parse_row(raw: dict, line: int, source: str) -> DriveRow:
     """Parse one CSV dict; raises ValueError naming the field."""
 
     def num(key, default=None):
-        text = (raw.get(key) or "").strip()
-        if not text:
-            if default is None:
-                raise ValueError(f"field {key!r} is empty")
-            return default
-        try:
-            value = float(text)
-        except ValueError:
-            raise ValueError(f"field {key!r}: {text!r} is not a number") from None
-        if not math.isfinite(value):
-            raise ValueError(f"field {key!r}: {text!r} is not finite")
-        return value
+        return csv_number(raw, key, default)
 
     def opt_int(key):
         text = (raw.get(key) or "").strip()
@@ -139,9 +128,9 @@ def _parse_row(raw: dict, line: int, source: str) -> DriveRow:
         try:
             value = float(text)
         except ValueError:
-            raise ValueError(f"field {key!r}: {text!r} is not a cell index") from None
+            raise ValueError(f"{key}: {text!r} is not a cell index") from None
         if value != int(value) or value < 0:
-            raise ValueError(f"field {key!r}: {text!r} is not a non-negative integer cell index")
+            raise ValueError(f"{key}: {text!r} is not a non-negative integer cell index")
         return int(value)
 
     def opt_float(key):

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["COLUMNS", "LogError", "DriveLog", "read_log", "write_log"]
+__all__ = ["COLUMNS", "LogError", "DriveLog", "read_log", "write_log", "csv_number"]
 
 COLUMNS = ("time", "terrain", "pitch", "slip", "sinkage", "roughness")
 _REQUIRED = ("terrain", "pitch", "slip")
@@ -46,7 +46,9 @@ class DriveLog:
         return {c: getattr(self, c) for c in COLUMNS}
 
 
-def _number(row: dict, name: str, default: float | None) -> float:
+def csv_number(row: dict, name: str, default: float | None = None) -> float:
+    """Field ``name`` of a CSV row as a finite float (``default`` when empty;
+    with no default an empty field is an error). Errors name the field."""
     raw = (row.get(name) or "").strip()
     if raw == "":
         if default is None:
@@ -96,15 +98,15 @@ def read_log(path: str | Path, terrains: list[str] | None = None) -> DriveLog:
                     raise ValueError("terrain: missing")
                 if terrains is not None and terrain not in terrains:
                     raise ValueError(f"terrain: {terrain!r} is not known; known: {', '.join(terrains)}")
-                t = _number(row, "time", float(i))
-                pitch = _number(row, "pitch", None)
-                slip = _number(row, "slip", None)
+                t = csv_number(row, "time", float(i))
+                pitch = csv_number(row, "pitch", None)
+                slip = csv_number(row, "slip", None)
                 if not -1.0 <= slip <= 1.0:
                     raise ValueError(f"slip: {slip!r} is outside -1..1 (a fraction: 0.25 = 25%)")
-                sink = _number(row, "sinkage", 0.0)
+                sink = csv_number(row, "sinkage", 0.0)
                 if sink < 0:
                     raise ValueError(f"sinkage: must be >= 0, got {sink!r}")
-                rough = _number(row, "roughness", 0.0)
+                rough = csv_number(row, "roughness", 0.0)
                 if rough < 0:
                     raise ValueError(f"roughness: must be >= 0, got {rough!r}")
             except ValueError as exc:

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from asas_torch.config import TrafficConfig
 from asas_torch.traffic.queues import N_BINS
 
 __all__ = [
@@ -44,12 +45,13 @@ class RiskRules:
     else low. A sample counts as high slip when ``slip > slip_threshold``.
     """
 
-    slip_threshold: float = 0.20
-    rf_medium: float = 0.05
-    rf_high: float = 0.65
-    es_medium: float = 0.20
-    es_high: float = 0.50
-    reliable_fraction: float = 0.25
+    # One source of truth for the numbers: the config's defaults.
+    slip_threshold: float = TrafficConfig.slip_threshold
+    rf_medium: float = TrafficConfig.rf_medium
+    rf_high: float = TrafficConfig.rf_high
+    es_medium: float = TrafficConfig.es_medium
+    es_high: float = TrafficConfig.es_high
+    reliable_fraction: float = TrafficConfig.reliable_fraction
 
 
 def queue_statistics(values: np.ndarray, mask: np.ndarray, slip_threshold: float) -> dict[str, np.ndarray]:
