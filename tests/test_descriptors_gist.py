@@ -10,20 +10,7 @@ from skimage.filters import gabor_kernel as sk_gabor_kernel
 
 from asas_torch.descriptors import GIST, DescriptorInputError, gist
 from asas_torch.descriptors.filters import gabor_bank
-
-
-def textured_cells(n, size=50, seed=0):
-    rng = np.random.default_rng(seed)
-    y, x = np.mgrid[0:size, 0:size].astype(float)
-    out = []
-    for _ in range(n):
-        img = np.zeros((size, size))
-        for _ in range(3):
-            a, f, ph = rng.uniform(0, np.pi), rng.uniform(0.03, 0.3), rng.uniform(0, 2 * np.pi)
-            img += rng.uniform(0.2, 1) * np.sin(2 * np.pi * f * (x * np.cos(a) + y * np.sin(a)) + ph)
-        img += 0.3 * rng.standard_normal((size, size))
-        out.append((img - img.min()) / (img.max() - img.min()))
-    return np.stack(out)
+from _textures import textured_cells
 
 
 def ref_kernel(sigma, theta, lam, window=6.0):

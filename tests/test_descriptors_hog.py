@@ -9,22 +9,7 @@ from skimage.transform import resize as sk_resize
 
 from asas_torch.descriptors import HOG, DescriptorInputError, hog, rotate_invariant
 from asas_torch.descriptors.hog import hog_scale_sizes
-
-
-def textured_cells(n, size=50, seed=0):
-    """Random oriented gratings plus noise, in [0, 1], float64 numpy (n, size, size)."""
-    rng = np.random.default_rng(seed)
-    y, x = np.mgrid[0:size, 0:size].astype(float)
-    out = []
-    for _ in range(n):
-        img = np.zeros((size, size))
-        for _ in range(3):
-            a, f, ph = rng.uniform(0, np.pi), rng.uniform(0.03, 0.3), rng.uniform(0, 2 * np.pi)
-            img += rng.uniform(0.2, 1) * np.sin(2 * np.pi * f * (x * np.cos(a) + y * np.sin(a)) + ph)
-        img += 0.3 * rng.standard_normal((size, size))
-        img = (img - img.min()) / (img.max() - img.min())
-        out.append(img)
-    return np.stack(out)
+from _textures import textured_cells
 
 
 def ref_hog(cell, scales=(1, 2, 4, 6), n=8, ri="local", normalize="none", resize="1/sigma", magnitude="mean"):
