@@ -189,6 +189,8 @@ class CNNClassifier:
         with warnings.catch_warnings():
             # Lightning's advice on num_workers for a tiny in-memory dataset.
             warnings.filterwarnings("ignore", message=".*does not have many workers.*")
+            # A deprecation inside Lightning itself (torch's pytree API), not ours.
+            warnings.filterwarnings("ignore", message=r".*isinstance\(treespec, LeafSpec\).*")
             trainer.fit(lit, loader)
         self.model_ = model.eval()
         self.n_classes_ = n_classes
