@@ -33,6 +33,16 @@ def _rgb(c) -> tuple:
     return tuple(v / 255 for v in c)
 
 
+
+def _save(plt, fig, path: str | Path) -> Path:
+    """Lay out, write (creating the folder) and close a figure."""
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
 def plot_slip_vs_slope(model, terrain: str, path: str | Path, title: str | None = None, mark: tuple | None = None) -> Path:
     """Expected slip vs slope for ``terrain`` with the queue samples and the
     risk bands.
@@ -76,12 +86,7 @@ def plot_slip_vs_slope(model, terrain: str, path: str | Path, title: str | None 
     handles = [plt.Rectangle((0, 0), 1, 1, color=_rgb(RISK_COLORS[k]), alpha=0.4) for k in ("low", "medium", "high")]
     h0, l0 = ax.get_legend_handles_labels()
     ax.legend(h0 + handles, l0 + ["low", "medium", "high"], loc="upper left", fontsize=8, ncol=2)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_thresholds(history: Sequence[dict], terrain: str, path: str | Path, title: str | None = None) -> Path:
@@ -107,12 +112,7 @@ def plot_thresholds(history: Sequence[dict], terrain: str, path: str | Path, tit
     ax.set_ylim(0, 46)
     ax.set_title(title or f"risk thresholds over time: {terrain}")
     ax.legend(loc="upper right", fontsize=8)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
 
 
 def plot_simulator_curves(path: str | Path, seed: int = 0, mechanics: dict | None = None) -> Path:
@@ -136,9 +136,4 @@ def plot_simulator_curves(path: str | Path, seed: int = 0, mechanics: dict | Non
     ax.set_ylim(-5, 105)
     ax.set_title("simulated slip vs slope (Janosi-Hanamoto traction balance)")
     ax.legend()
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(plt, fig, path)
