@@ -33,7 +33,6 @@ def _rgb(c) -> tuple:
     return tuple(v / 255 for v in c)
 
 
-
 def _save(plt, fig, path: str | Path) -> Path:
     """Lay out, write (creating the folder) and close a figure."""
     fig.tight_layout()
@@ -42,6 +41,7 @@ def _save(plt, fig, path: str | Path) -> Path:
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
 
 def plot_slip_vs_slope(model, terrain: str, path: str | Path, title: str | None = None, mark: tuple | None = None) -> Path:
     """Expected slip vs slope for ``terrain`` with the queue samples and the
