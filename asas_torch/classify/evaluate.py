@@ -365,8 +365,10 @@ def write_outputs(metrics: dict, out_dir: str | Path, config_dict: dict | None =
             w.writerow([name] + [m["per_class"][c] for c in metrics["classes"]]
                        + [m["average"], m["minimum"], m["cells_per_s"]])
     for name, m in metrics["methods"].items():
+        # The CNN works on the raw cells, not on the run's descriptor.
+        source = "raw cells" if name == "cnn" else metrics.get("descriptor", "")
         save_confusion_png(out / f"confusion_{name}.png", m["confusion"], metrics["classes"],
-                           f"{metrics.get('descriptor', '')} {name}: avg {_pct(m['average'])}")
+                           f"{source} {name}: avg {_pct(m['average'])}")
     if config_dict is not None:
         import yaml
 
