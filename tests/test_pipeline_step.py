@@ -9,6 +9,7 @@ from asas_torch.config import Config
 from asas_torch.data.synthetic import generate_split_scene
 from asas_torch.pipeline.slope import SlopeInputError
 from asas_torch.pipeline.step import FunctionClassifier, RoverStep, as_classifier, compose_risk_map, predict_risk, run_step
+from _libraries import small_library
 
 CLASSES = ["sand", "bedrock", "gravel"]
 
@@ -147,22 +148,6 @@ def test_compose_cell_unknown_threshold():
     assert risk.risk_level[0, 0] == "medium" and risk.risk_level[1, 0] == "low"
 
 
-def _small_library(cfg):
-    """A library of pure synthetic texture cells, HOG descriptors (20 per class)."""
-    from asas_torch.classify.library import TerrainLibrary
-    from asas_torch.data.synthetic import render_class
-    from asas_torch.descriptors.registry import build_descriptor, describe
-
-    rng = np.random.default_rng(0)
-    cells, labels = [], []
-    for k, name in enumerate(CLASSES):
-        tex = np.clip(render_class(name, rng, 200, 250), 0, 1).astype(np.float32)
-        cells += [tex[r:r + 50, c:c + 50] for r in range(0, 200, 50) for c in range(0, 250, 50)]
-        labels += [k] * 20
-    cells = torch.from_numpy(np.stack(cells))[:, None]
-    d = describe(build_descriptor(cfg.descriptor), cells)
-    return TerrainLibrary(d, torch.tensor(labels), cells.mean(dim=(1, 2, 3)), CLASSES,
-                          descriptor_config=cfg.descriptor, reference_mean=float(cells.mean()))
 
 
 def test_real_library_classifies_the_split_scene(scene):
@@ -171,7 +156,7 @@ def test_real_library_classifies_the_split_scene(scene):
 
     cfg = Config()
     cfg.classifier.k = 5
-    lib = _small_library(cfg)
+    lib = small_library(cfg)
     model = TrafficabilityModel()
     for _ in range(5):  # hand-made: sand slips 30 % from 10 degrees on, gravel stays at 5 %
         model.add_many(["sand"] * 40 + ["gravel"] * 40, list(np.arange(0, 40, 1.0)) * 2,
@@ -193,7 +178,7 @@ def test_library_classifier_add_grows_the_fifo_library(scene):
 
     cfg = Config()
     cfg.classifier.k = 5
-    lib = _small_library(cfg)
+    lib = small_library(cfg)
     lib.set_capacity(20)  # FIFO: each class keeps its newest 20 cells
     clf = LibraryClassifier(lib, cfg)
     res = run_step(scene[0], clf, HandModel(), slope=5.0, config=cfg)

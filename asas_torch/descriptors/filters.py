@@ -36,6 +36,7 @@ __all__ = [
     "MR8_SUPPORT",
     "correlate_direct",
     "correlate_fft",
+    "fft_bank_for",
     "FFTBank",
     "fft_size",
     "DIRECT_MAX_KERNEL",
@@ -269,6 +270,14 @@ class FFTBank:
         spec = np.fft.fft2(buf)
         self.spectrum = torch.from_numpy(spec.astype(np.complex64))
         self.spectrum_double = torch.from_numpy(spec)  # for float64 input (tests, gradcheck)
+
+
+def fft_bank_for(cache: dict, kernels: np.ndarray, radius: int, h: int, w: int) -> "FFTBank":
+    """The :class:`FFTBank` of ``kernels`` for ``h x w`` cells mirror-padded
+    by ``radius``, built once per size and kept in ``cache``."""
+    if (h, w) not in cache:
+        cache[(h, w)] = FFTBank(kernels, (fft_size(h + 2 * radius), fft_size(w + 2 * radius)))
+    return cache[(h, w)]
 
 
 def correlate_fft(x: torch.Tensor, bank: FFTBank, padded: bool = False) -> torch.Tensor:

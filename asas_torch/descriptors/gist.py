@@ -12,7 +12,7 @@ import torch
 
 from ._base import Descriptor
 from ._checks import check_cells, check_option, check_scales
-from .filters import DIRECT_MAX_KERNEL, FFTBank, correlate_direct, correlate_fft, correlation_matrix, fft_size, gabor_bank
+from .filters import DIRECT_MAX_KERNEL, FFTBank, correlate_direct, correlate_fft, correlation_matrix, fft_bank_for, gabor_bank
 from .rotation import RI_MODES, rotate_invariant
 
 __all__ = ["GIST", "gist", "WAVELENGTHS", "CONV_MODES"]
@@ -58,10 +58,7 @@ class _GaborScale:
 
     def fft(self, h: int, w: int) -> FFTBank:
         """The FFT spectra for ``h x w`` cells (built once per size)."""
-        if (h, w) not in self._fft:
-            size = (fft_size(h + 2 * self.radius), fft_size(w + 2 * self.radius))
-            self._fft[(h, w)] = FFTBank(self.kernels, size)
-        return self._fft[(h, w)]
+        return fft_bank_for(self._fft, self.kernels, self.radius, h, w)
 
     def matrices(self, h: int, w: int):
         """Row and column matrices of the separable path for ``h x w`` cells.

@@ -11,7 +11,7 @@ import torch
 
 from ._base import Descriptor
 from ._checks import NotFittedError, check_cells, check_option, check_scales
-from .filters import MR8_SUPPORT, FFTBank, correlate_direct, correlate_fft, fft_size, mr8_bank
+from .filters import MR8_SUPPORT, FFTBank, correlate_direct, correlate_fft, fft_bank_for, mr8_bank
 
 __all__ = ["MR8", "mr8_responses", "TextonDictionary", "Textons", "texton_histogram"]
 
@@ -38,10 +38,7 @@ class MR8:
         self._fft = {}
 
     def bank(self, h: int, w: int) -> FFTBank:
-        if (h, w) not in self._fft:
-            size = (fft_size(h + 2 * self.radius), fft_size(w + 2 * self.radius))
-            self._fft[(h, w)] = FFTBank(self.kernels, size)
-        return self._fft[(h, w)]
+        return fft_bank_for(self._fft, self.kernels, self.radius, h, w)
 
     def reduce(self, resp: torch.Tensor) -> torch.Tensor:
         """``(B, 2 S n + 2, h, w)`` raw responses -> ``(B, 2 + 2 S, h, w)``."""
