@@ -40,11 +40,23 @@ def ref_hog(cell, scales=(1, 2, 4, 6), n=8, ri="local", normalize="none", resize
     return d
 
 
+@pytest.fixture(params=["kernel", "torch"])
+def backend(request, monkeypatch):
+    """Run a test through the fused CPU kernel and through the torch ops."""
+    import importlib
+
+    hog_module = importlib.import_module("asas_torch.descriptors.hog")  # the package exports hog()
+    if request.param == "torch":
+        monkeypatch.setattr(hog_module, "_orientation_hist", hog_module._orientation_hist_torch)
+    return request.param
+
+
 def rel_err(a, b):
     a, b = np.asarray(a, float), np.asarray(b, float)
     return np.abs(a - b).max() / np.abs(b).max()
 
 
+@pytest.mark.usefixtures("backend")
 class TestHOGReference:
     @pytest.mark.parametrize(
         "kw",
@@ -105,6 +117,37 @@ class TestHOGReference:
             assert int(d[0].argmax()) == expected_bin, deg
 
 
+class TestHOGKernel:
+    """The fused CPU kernel against the torch ops of the same definition."""
+
+    def test_equals_torch_ops(self):
+        from asas_torch.descriptors._hog_kernel import orientation_sums
+        from asas_torch.descriptors.hog import _orientation_hist_torch
+
+        x = torch.from_numpy(textured_cells(40, seed=11, size=33))
+        for n in (8, 5):
+            a, b = orientation_sums(x, n), _orientation_hist_torch(x, n)
+            assert a.dtype == torch.float64 and a.shape == (40, n)
+            assert torch.allclose(a, b, rtol=1e-9, atol=1e-9)
+            a32, b32 = orientation_sums(x.float(), n), _orientation_hist_torch(x.float(), n)
+            assert a32.dtype == torch.float32
+            assert rel_err(a32.numpy(), b32.numpy()) < 1e-5
+
+    def test_serial_equals_parallel(self):
+        from asas_torch.descriptors._hog_kernel import orientation_sums
+
+        x = torch.rand(64, 20, 17)
+        threads = torch.get_num_threads()
+        try:
+            torch.set_num_threads(1)
+            one = orientation_sums(x, 8)
+            torch.set_num_threads(2)
+            two = orientation_sums(x, 8)
+        finally:
+            torch.set_num_threads(threads)
+        assert torch.equal(one, two)
+
+
 class TestHOGInvariance:
     def test_rot90_local_ri(self):
         cells = textured_cells(4, seed=3)
@@ -124,9 +167,13 @@ class TestHOGInvariance:
         assert rel_err(b.numpy(), a.numpy()) < 1e-4
 
     @pytest.mark.parametrize("normalize", ["none", "l1", "l2"])
-    def test_constant_cell_is_zero(self, normalize):
-        d = HOG(normalize=normalize)(torch.full((2, 1, 50, 50), 0.7))
-        assert torch.isfinite(d).all() and d.abs().max() == 0
+    @pytest.mark.parametrize("scales", [(1, 2, 4, 6), (2, 4)])  # with and without the cell's own size
+    def test_constant_cell_is_zero(self, normalize, scales):
+        x = torch.rand(3, 1, 50, 50)
+        x[1] = 0.7  # a constant cell between two textured ones
+        d = HOG(scales=scales, normalize=normalize)(x)
+        assert torch.isfinite(d).all() and d[1].abs().max() == 0
+        assert (d[[0, 2]].abs().sum(1) > 0).all()
 
     def test_normalisations(self):
         x = torch.from_numpy(textured_cells(3, seed=5)).float()[:, None]

@@ -41,7 +41,7 @@ def hog_min_size(scales, resize: str = "1/sigma") -> int:
 
 #: Cells per internal block: larger blocks spill the caches and make the
 #: allocator map fresh pages on every call (measured 25% slower at 2,048).
-_SUB_BATCH = 256
+_SUB_BATCH = 512
 
 
 @lru_cache(maxsize=64)
@@ -64,11 +64,16 @@ def _resize_ops(h: int, w: int, scales: tuple, resize: str):
 
 def _hog_block(x, rows, cols_all, widths, identity, n_orientations, magnitude):
     """``(b, h, w)`` cells -> ``(b, S, n_orientations)`` histograms."""
-    # Gradients ignore a constant offset and the resize keeps it (its rows sum
-    # to 1), so subtracting each cell's first pixel changes nothing but makes
-    # a constant cell exactly zero (no rounding residue for l1/l2 to blow up).
-    # Done per block, while the block is in cache.
-    x = x - x[:, :1, :1]
+    # A constant cell must give exactly zero, but the resize of a constant is
+    # constant only up to rounding (its rows sum to 1 up to rounding), which
+    # l1/l2 would blow up into a histogram of noise. With the cell's own size
+    # among the scales, a cell is constant iff its gradients there are all
+    # zero (the [-1 0 1] differences with replicated borders vanish only on a
+    # constant image), so such cells are zeroed afterwards. Without it each
+    # cell's first pixel is subtracted (gradients ignore the offset and the
+    # resize keeps it), which costs a pass over the block.
+    if not any(identity):
+        x = x - x[:, :1, :1]
     t = torch.matmul(x, cols_all) if widths else None  # (b, h, sum of widths)
     hists = []
     k = start = 0
@@ -83,7 +88,12 @@ def _hog_block(x, rows, cols_all, widths, identity, n_orientations, magnitude):
         if magnitude == "mean":
             hst = hst / float(small.shape[1] * small.shape[2])
         hists.append(hst)
-    return torch.stack(hists, 1)
+    out = torch.stack(hists, 1)
+    if any(identity):
+        constant = hists[identity.index(True)].sum(1) == 0
+        if bool(constant.any()):
+            out[constant] = 0.0
+    return out
 
 
 def _gradients(img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -107,7 +117,20 @@ def _gradients(img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _orientation_hist(img: torch.Tensor, n_orientations: int) -> torch.Tensor:
-    """``(B, m, n)`` images -> ``(B, n_orientations)`` magnitude sums."""
+    """``(B, m, n)`` images -> ``(B, n_orientations)`` magnitude sums.
+
+    On the CPU (without autograd) the fused kernel of :mod:`._hog_kernel`;
+    elsewhere the same definition in torch ops (:func:`_orientation_hist_torch`).
+    """
+    if img.device.type == "cpu" and not (torch.is_grad_enabled() and img.requires_grad):
+        from ._hog_kernel import orientation_sums
+
+        return orientation_sums(img, n_orientations)
+    return _orientation_hist_torch(img, n_orientations)
+
+
+def _orientation_hist_torch(img: torch.Tensor, n_orientations: int) -> torch.Tensor:
+    """Torch ops for :func:`_orientation_hist` (any device, differentiable)."""
     dx, dy = _gradients(img)
     mag = torch.sqrt(torch.addcmul(dx * dx, dy, dy)).flatten(1)  # 2x faster than hypot here
     # Folded orientation: atan(dy / dx) equals atan2(dy, dx) modulo pi, which
