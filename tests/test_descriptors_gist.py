@@ -77,6 +77,36 @@ class TestGISTReference:
         assert rel_err(gist(x, ri="none", conv=conv).numpy(), auto) < 1e-4
 
 
+class TestGISTKernel:
+    """The fused CPU recombination against the torch ops of the same definition."""
+
+    @pytest.mark.parametrize("n", [8, 5, 6, 1])
+    @pytest.mark.parametrize("dtype", [torch.float64, torch.float32])
+    def test_equals_torch_ops(self, n, dtype):
+        import importlib
+
+        G = importlib.import_module("asas_torch.descriptors.gist")  # the package exports gist()
+        bs, h, w = 40, 7, 9
+        u = n // 2 + 1
+        pairs = [j for j in range(u) if 0 < j and 2 * j != n]
+        prod = torch.randn(u, 2 * h, 2 * bs * w, dtype=dtype, generator=torch.Generator().manual_seed(n))
+        a = G._recombined_mean_abs(prod, bs, h, w, n, pairs)
+        b = G._recombined_mean_abs_torch(prod, bs, h, w, n, pairs)
+        assert a.shape == (bs, n) and a.dtype == dtype
+        assert torch.allclose(a, b, rtol=1e-5 if dtype == torch.float32 else 1e-12)
+
+    def test_torch_path_matches_reference(self, monkeypatch):
+        import importlib
+
+        G = importlib.import_module("asas_torch.descriptors.gist")
+        monkeypatch.setattr(G, "_recombined_mean_abs", G._recombined_mean_abs_torch)
+        cells = textured_cells(2, seed=1)
+        ours = gist(torch.from_numpy(cells).float()[:, None], conv="separable").numpy()
+        for i, c in enumerate(cells):
+            ref = ref_gist(c)
+            assert rel_err(ours[i] / ours[i].sum(), ref / ref.sum()) < 1e-4
+
+
 class TestGISTInvariance:
     def test_rot90_local_ri(self):
         cells = textured_cells(3, seed=3)

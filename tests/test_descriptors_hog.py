@@ -121,7 +121,7 @@ class TestHOGKernel:
     """The fused CPU kernel against the torch ops of the same definition."""
 
     def test_equals_torch_ops(self):
-        from asas_torch.descriptors._hog_kernel import orientation_sums
+        from asas_torch.descriptors._cpu_kernels import orientation_sums
         from asas_torch.descriptors.hog import _orientation_hist_torch
 
         x = torch.from_numpy(textured_cells(40, seed=11, size=33))
@@ -134,7 +134,7 @@ class TestHOGKernel:
             assert rel_err(a32.numpy(), b32.numpy()) < 1e-5
 
     def test_serial_equals_parallel(self):
-        from asas_torch.descriptors._hog_kernel import orientation_sums
+        from asas_torch.descriptors._cpu_kernels import orientation_sums
 
         x = torch.rand(64, 20, 17)
         threads = torch.get_num_threads()

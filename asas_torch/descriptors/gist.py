@@ -109,12 +109,36 @@ def _separable_mean_magnitude(cells: torch.Tensor, scale: _GaborScale) -> torch.
         bs = x.shape[0]
         y = torch.matmul(x, t).reshape(bs, h, u, 2, w).permute(2, 1, 3, 0, 4).reshape(u, h, 2 * bs * w)
         prod = torch.bmm(cst, y)  # (u, 2h, 2 bs w): [[Cr Yr, Cr Yi], [Ci Yr, Ci Yi]]
-        m = bs * w
-        crr, cri, cir, cii = prod[:, :h, :m], prod[:, :h, m:], prod[:, h:, :m], prod[:, h:, m:]
-        out[i : i + bs, :u] = _mean_abs(crr - cii, cir + cri, bs, h, w).T
-        if pairs:
-            pj = torch.tensor(pairs)
-            out[i : i + bs, n - pj] = _mean_abs(crr[pj] + cii[pj], cir[pj] - cri[pj], bs, h, w).T
+        out[i : i + bs] = _recombined_mean_abs(prod, bs, h, w, n, pairs)
+    return out
+
+
+def _recombined_mean_abs(prod: torch.Tensor, bs: int, h: int, w: int, n: int, pairs: list) -> torch.Tensor:
+    """``(bs, n)`` mean magnitudes from the column-pass products ``prod``.
+
+    Orientation ``u`` is ``(Cr Yr - Ci Yi) + i (Ci Yr + Cr Yi)`` and its
+    partner ``n - u`` is ``(Cr Yr + Ci Yi) + i (Ci Yr - Cr Yi)``. On the CPU
+    (without autograd) one fused pass (:mod:`._cpu_kernels`); elsewhere
+    torch ops (:func:`_recombined_mean_abs_torch`).
+    """
+    if prod.device.type == "cpu" and not (torch.is_grad_enabled() and prod.requires_grad):
+        from ._cpu_kernels import gabor_mean_magnitudes
+
+        return gabor_mean_magnitudes(prod, bs, w, n)
+    return _recombined_mean_abs_torch(prod, bs, h, w, n, pairs)
+
+
+def _recombined_mean_abs_torch(prod: torch.Tensor, bs: int, h: int, w: int, n: int, pairs: list) -> torch.Tensor:
+    """Torch ops for :func:`_recombined_mean_abs` (any device, differentiable)."""
+    u = prod.shape[0]
+    m = bs * w
+    crr, cri, cir, cii = prod[:, :h, :m], prod[:, :h, m:], prod[:, h:, :m], prod[:, h:, m:]
+    out = prod.new_empty((bs, n))
+    out[:, :u] = _mean_abs(crr - cii, cir + cri, bs, h, w).T
+    if pairs:
+        # The partners are u = 1 .. len(pairs): slices, not gathers.
+        lo, hi = pairs[0], pairs[-1] + 1
+        out[:, n - hi + 1 : n - lo + 1] = _mean_abs(crr[lo:hi] + cii[lo:hi], cir[lo:hi] - cri[lo:hi], bs, h, w).T.flip(1)
     return out
 
 

@@ -119,11 +119,11 @@ def _gradients(img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
 def _orientation_hist(img: torch.Tensor, n_orientations: int) -> torch.Tensor:
     """``(B, m, n)`` images -> ``(B, n_orientations)`` magnitude sums.
 
-    On the CPU (without autograd) the fused kernel of :mod:`._hog_kernel`;
+    On the CPU (without autograd) the fused kernel of :mod:`._cpu_kernels`;
     elsewhere the same definition in torch ops (:func:`_orientation_hist_torch`).
     """
     if img.device.type == "cpu" and not (torch.is_grad_enabled() and img.requires_grad):
-        from ._hog_kernel import orientation_sums
+        from ._cpu_kernels import orientation_sums
 
         return orientation_sums(img, n_orientations)
     return _orientation_hist_torch(img, n_orientations)
