@@ -143,3 +143,32 @@ class TestTextons:
         assert t(cells).shape == (6, 8) and Textons().out_dim == 32
         with pytest.raises(ValueError, match="smaller than the largest filter support 49x49"):
             t(torch.rand(1, 1, 40, 40))
+
+
+class TestTextonsKernel:
+    """The fused CPU path (MR8 maxima + nearest texton + histogram in one
+    pass) against the torch ops it replaces."""
+
+    @staticmethod
+    def _torch_path(t, cells):
+        from asas_torch.descriptors import mr8_responses, texton_histogram
+
+        return texton_histogram(mr8_responses(cells, t.mr8), t.textons.to(cells.dtype))
+
+    @pytest.mark.parametrize("scales", [(1.0, 2.0, 4.0), (1.0, 2.0)])  # the unrolled 8-D and the generic loop
+    def test_equals_torch_ops(self, scales):
+        cells = torch.from_numpy(textured_cells(37, seed=9))[:, None]  # float64: no near-ties
+        t = Textons(n_textons=6, scales=scales, seed=1).fit(cells[:8])
+        with torch.no_grad():
+            fused = t(cells)
+            ref = self._torch_path(t, cells)
+        assert fused.shape == (37, 6) and fused.dtype == torch.float64
+        assert torch.equal(fused, ref)
+
+    def test_float32_within_a_pixel_or_two(self, fitted):
+        t, cells = fitted
+        with torch.no_grad():
+            fused, ref = t(cells), self._torch_path(t, cells)
+        # float32 distances summed in another order may flip a near-tie pixel.
+        assert (fused - ref).abs().max() <= 2.0 / (50 * 50) + 1e-7
+        assert torch.allclose(fused.sum(1), torch.ones(len(cells)))

@@ -36,6 +36,7 @@ __all__ = [
     "MR8_SUPPORT",
     "correlate_direct",
     "correlate_fft",
+    "correlate_fft_packed",
     "fft_bank_for",
     "FFTBank",
     "fft_size",
@@ -280,19 +281,16 @@ def fft_bank_for(cache: dict, kernels: np.ndarray, radius: int, h: int, w: int) 
     return cache[(h, w)]
 
 
-def correlate_fft(x: torch.Tensor, bank: FFTBank, padded: bool = False) -> torch.Tensor:
-    """Mirror-padded correlation through the FFT.
-
-    Args:
-        x: ``(B, 1, h, w)`` cells (``h + 2 r`` and ``w + 2 r`` at most ``bank.size``).
-        bank: the kernels' :class:`FFTBank`.
-        padded: ``x`` already carries a border of ``r`` real (or mirrored)
-            pixels on each side: no padding, and the output is the inner
-            ``(h - 2 r, w - 2 r)`` (a "valid" correlation; dense tiles).
+def correlate_fft_packed(x: torch.Tensor, bank: FFTBank, padded: bool = False) -> tuple[torch.Tensor, slice]:
+    """The FFT correlation of :func:`correlate_fft` before unpacking.
 
     Returns:
-        ``(B, K, h, w)`` responses (``(B, K, h - 2r, w - 2r)`` if ``padded``),
-        complex for complex kernels.
+        ``(out, rows)``: ``out`` is ``(B, C, H, w)`` complex, where ``H`` is
+        the padded height and ``rows`` the slice of it that holds the ``h``
+        output rows. For a real bank, real kernel ``q`` is the real (even
+        ``q``) or imaginary (odd ``q``) part of channel ``q // 2``. Fused
+        consumers (:mod:`._cpu_kernels`) read it in place, without the copy
+        that unpacking costs.
     """
     r = bank.radius
     double = x.dtype == torch.float64
@@ -307,8 +305,26 @@ def correlate_fft(x: torch.Tensor, bank: FFTBank, padded: bool = False) -> torch
     # Inverse transform pruned to the columns, then rows, that are kept
     # (the contiguous axis first: measured 2.5x faster than the other order).
     out = torch.fft.ifft(spec, dim=-1)[..., r : r + w]
-    out = torch.fft.ifft(out, dim=-2)[..., r : r + h, :]
+    return torch.fft.ifft(out, dim=-2), slice(r, r + h)
+
+
+def correlate_fft(x: torch.Tensor, bank: FFTBank, padded: bool = False) -> torch.Tensor:
+    """Mirror-padded correlation through the FFT.
+
+    Args:
+        x: ``(B, 1, h, w)`` cells (``h + 2 r`` and ``w + 2 r`` at most ``bank.size``).
+        bank: the kernels' :class:`FFTBank`.
+        padded: ``x`` already carries a border of ``r`` real (or mirrored)
+            pixels on each side: no padding, and the output is the inner
+            ``(h - 2 r, w - 2 r)`` (a "valid" correlation; dense tiles).
+
+    Returns:
+        ``(B, K, h, w)`` responses (``(B, K, h - 2r, w - 2r)`` if ``padded``),
+        complex for complex kernels.
+    """
+    full, rows = correlate_fft_packed(x, bank, padded)
+    out = full[..., rows, :]
     if bank.complex:
         return out
-    b = out.shape[0]
+    b, _, h, w = out.shape
     return torch.view_as_real(out).permute(0, 1, 4, 2, 3).reshape(b, -1, h, w)[:, : bank.n_kernels]

@@ -11,11 +11,11 @@ import torch
 
 from ._base import Descriptor
 from ._checks import NotFittedError, check_cells, check_option, check_scales
-from .filters import MR8_SUPPORT, FFTBank, correlate_direct, correlate_fft, fft_bank_for, mr8_bank
+from .filters import MR8_SUPPORT, FFTBank, correlate_direct, correlate_fft, correlate_fft_packed, fft_bank_for, mr8_bank
 
 __all__ = ["MR8", "mr8_responses", "TextonDictionary", "Textons", "texton_histogram"]
 
-_FFT_BUDGET = 12 * 2**20
+_FFT_BUDGET = 6 * 2**20  # measured: 6-8 MB (4-5 cells of 50x50) beat 12 MB and up by ~10%
 _HIST_SUB_BATCH = 128
 
 
@@ -266,6 +266,8 @@ class Textons(Descriptor):
         return super().forward(cells)
 
     def _describe(self, cells):
+        if cells.device.type == "cpu" and not (torch.is_grad_enabled() and cells.requires_grad):
+            return self._describe_fused(cells)
         # Sub-batches: the responses (8 per pixel) and the pixel-to-texton
         # distances (k per pixel) of a whole 2,048-cell chunk would take ~0.8 GB.
         parts = []
@@ -273,6 +275,24 @@ class Textons(Descriptor):
             resp = mr8_responses(cells[i : i + _HIST_SUB_BATCH], self.mr8)
             parts.append(texton_histogram(resp, self.textons.to(resp.dtype)))
         return torch.cat(parts)
+
+    def _describe_fused(self, cells):
+        """CPU: the FFT filtering in torch, then the MR8 maxima, the nearest
+        texton and the histogram in one pass over the packed filter outputs
+        (:func:`._cpu_kernels.mr8_texton_histograms`), with no unpacked
+        ``(B, 38, h, w)`` or ``(B, 8, h, w)`` responses in memory."""
+        from ._cpu_kernels import mr8_texton_histograms
+
+        h, w = cells.shape[-2:]
+        fb = self.mr8.bank(h, w)
+        sub = max(1, _FFT_BUDGET // (fb.spectrum.shape[0] * fb.size[0] * fb.size[1] * 8))
+        n_oriented = 2 * len(self.scales) * self.mr8.n_orientations
+        parts = []
+        for i in range(0, cells.shape[0], sub):
+            packed, rows = correlate_fft_packed(cells[i : i + sub], fb)
+            parts.append(mr8_texton_histograms(packed, rows, slice(0, w), n_oriented, self.mr8.n_orientations,
+                                               self.textons))
+        return torch.cat(parts).to(cells.dtype)
 
     def describe_image(self, images, cell_size):
         self._check_fitted()
