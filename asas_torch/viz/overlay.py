@@ -12,7 +12,7 @@ import numpy as np
 
 from .colors import class_color
 
-__all__ = ["overlay_cells", "save_overlay_png", "palette"]
+__all__ = ["overlay_cells", "encode_png_rgb", "save_overlay_png", "palette"]
 
 
 def palette(classes: Sequence[str]) -> np.ndarray:
@@ -74,13 +74,44 @@ def overlay_cells(
     return out
 
 
-def save_overlay_png(path: str | Path, rgb: np.ndarray, compress_level: int = 1) -> Path:
-    """Write an RGB overlay (fast zlib level by default: archives are large)."""
-    from PIL import Image
+def encode_png_rgb(rgb: np.ndarray, compress_level: int = 1) -> bytes:
+    """An 8-bit RGB (or grey) image as PNG bytes: filter type 0 ("None") on
+    every row and one zlib stream.
 
+    PNG (ISO/IEC 15948) is a signature, an ``IHDR`` chunk, ``IDAT`` chunks
+    holding the zlib-compressed rows (each row prefixed by its filter type)
+    and ``IEND``; each chunk is length, type, data, CRC-32. Pillow's encoder
+    tries a filter per row first, which on our tinted overlays doubled the
+    encoding time (4.1 ms against 2.1 ms per 250x150 overlay, zlib level 1)
+    and gave a larger file (51 kB against 48 kB). ``zlib.compress`` releases
+    the GIL, so a writer thread encodes while the main thread classifies.
+    """
+    import struct
+    import zlib
+
+    a = np.ascontiguousarray(rgb)
+    if a.dtype != np.uint8 or a.ndim not in (2, 3) or (a.ndim == 3 and a.shape[2] != 3):
+        raise ValueError(f"encode_png_rgb: expected uint8 (h, w) or (h, w, 3), got {a.dtype} {a.shape}")
+    h, w = a.shape[:2]
+    rows = np.empty((h, 1 + a[0].size), dtype=np.uint8)
+    rows[:, 0] = 0  # filter type 0 on every row
+    rows[:, 1:] = a.reshape(h, -1)
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    colour_type = 2 if a.ndim == 3 else 0
+    header = struct.pack(">IIBBBBB", w, h, 8, colour_type, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header)
+            + chunk(b"IDAT", zlib.compress(rows.tobytes(), compress_level)) + chunk(b"IEND", b""))
+
+
+def save_overlay_png(path: str | Path, rgb: np.ndarray, compress_level: int = 1) -> Path:
+    """Write an RGB overlay (:func:`encode_png_rgb`, fast zlib level by
+    default: archives are large), atomically (temporary file, then rename)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.png")
-    Image.fromarray(np.ascontiguousarray(rgb)).save(tmp, compress_level=compress_level)
+    tmp.write_bytes(encode_png_rgb(rgb, compress_level))
     tmp.replace(path)
     return path
