@@ -172,7 +172,7 @@ class _DescribedImages(torch.utils.data.Dataset):
             except Exception as exc:  # a batch job skips whatever breaks one file
                 items.append({"index": i, "error": f"{type(exc).__name__}: {exc}"})
                 continue
-            items.append({"index": i, "n": len(cells), "origins": cells.origins, "row_offset": cells.row_offsets[0],
+            items.append({"index": i, "n": len(cells), "origins": cells.origins.numpy(), "row_offset": cells.row_offsets[0],
                           "grid": cells.grid_shape[0]})
             parts.append(cells.cells)
         t1 = time.perf_counter()
@@ -184,6 +184,10 @@ class _DescribedImages(torch.utils.data.Dataset):
             inten = allc.mean(dim=(1, 2, 3))
             small = self.pool(allc)
             pos = 0
+            # numpy, not tensors: a tensor crosses to the main process through
+            # a shared-memory segment of its own, which for these few-kB
+            # arrays costs more than pickling the bytes.
+            d, inten = d.numpy(), inten.numpy()
             for it in good:
                 n = it["n"]
                 it.update(descriptors=d[pos : pos + n], intensities=inten[pos : pos + n],
@@ -220,14 +224,14 @@ def _run_workers(todo, pcfg, library, desc, pool_small, classify, write_image, s
         nonlocal acc, n_acc
         if not acc:
             return
-        d = torch.cat([a["descriptors"] for a in acc])
-        inten = torch.cat([a["intensities"] for a in acc])
+        d = torch.from_numpy(np.concatenate([a["descriptors"] for a in acc]))
+        inten = torch.from_numpy(np.concatenate([a["intensities"] for a in acc]))
         lab, conf = classify(d, inten)
         t = time.perf_counter()
         pos = 0
         for a in acc:
             n = a["descriptors"].shape[0]
-            write_image(str(todo[a["index"]]), a["origins"].numpy(), lab[pos : pos + n], conf[pos : pos + n],
+            write_image(str(todo[a["index"]]), a["origins"], lab[pos : pos + n], conf[pos : pos + n],
                         a["small"], a["row_offset"], a["grid"])
             pos += n
         st["write"] += time.perf_counter() - t
