@@ -189,12 +189,20 @@ def main(argv=None) -> int:
     ap.add_argument("--images", type=int, help="archive images (default 2,000; quick 400)")
     ap.add_argument("--skip-knn", action="store_true")
     ap.add_argument("--repeats", type=int, default=2, help="interleaved k-NN repeats, best of each (default 2)")
-    ap.add_argument("--workers", type=int, default=0, help="decoding processes for classify (default 0)")
+    ap.add_argument("--workers", type=int, default=None,
+                    help="worker processes for classify (default: as `asas classify`, one per core up to 4)")
     ap.add_argument("--no-overlays", action="store_true", help="classify without writing overlays")
-    ap.add_argument("--threads", type=int, default=0, help="torch threads in the classify process (0: torch's default)")
+    ap.add_argument("--threads", type=int, default=0,
+                    help="torch threads in the classify process (default: as `asas classify`, 1 with workers)")
     ap.add_argument("--skip-archive", action="store_true")
     ap.add_argument("--json", help="also write the results here")
     args = ap.parse_args(argv)
+    from asas_torch.classify.batch import default_workers
+
+    if args.workers is None:
+        args.workers = default_workers()
+    if not args.threads and args.workers > 0:
+        args.threads = 1
     n_q = args.queries or (100_000 if args.quick else 1_000_000)
     n_img = args.images or (400 if args.quick else 2_000)
     results: dict = {}

@@ -77,6 +77,18 @@ class ArchiveSummary:
         }
 
 
+def default_workers() -> int:
+    """Worker processes ``asas classify`` uses unless told: one per core, up
+    to 4, and none on a single core. Measured on two cores (2,000-image
+    synthetic archive, ``scripts/bench_classify.py``): two workers classify
+    about 1.6x as many images per second as the in-process path, whose
+    decoding shares one interpreter (and its lock) with everything else."""
+    import os
+
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return 0 if cores < 2 else min(cores, 4)
+
+
 def overlay_name(path: Path) -> str:
     """A flat, safe file name for an image's overlay."""
     parts = [p for p in Path(path).with_suffix("").parts[-3:] if p not in ("/", "\\")]

@@ -15,10 +15,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", required=True, help="output folder (cells.csv, overlays/, summary.json, skipped.csv)")
     p.add_argument("--method", default="knn", choices=["knn", "svm"], help="classifier (default knn)")
     p.add_argument("--batch-cells", type=int, default=2048, help="cells per batch (bounds memory; default 2048)")
-    p.add_argument("--workers", type=int, default=0,
-                   help="processes that read, preprocess and describe images (default 0: all in this process)")
+    p.add_argument("--workers", type=int, default=None,
+                   help="processes that read, preprocess and describe images (default: one per core, up to 4; "
+                        "0: all in this process)")
     p.add_argument("--threads", type=int, default=0,
-                   help="torch threads in this process (default 0: torch's choice; 1 is faster on a busy machine)")
+                   help="torch threads in this process (default 0: 1 with workers, which do the heavy work, "
+                        "else torch's choice)")
     p.add_argument("--no-overlays", action="store_true", help="write no overlay PNGs")
     p.add_argument("--overlay-scale", type=float, default=0.5,
                    help="overlay size relative to the image (default 0.5; 1 = full resolution)")
@@ -29,23 +31,34 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from asas_torch.classify.batch import classify_archive
+    from asas_torch.classify.batch import classify_archive, default_workers
     from asas_torch.classify.library import TerrainLibrary
 
     cfg = resolve_config(args)
-    if args.threads:
-        import torch
+    workers = default_workers() if args.workers is None else args.workers
+    if workers < 0:
+        print("asas classify: --workers must be >= 0")
+        return 2
+    threads = args.threads or (1 if workers > 0 else 0)
+    import torch
 
-        torch.set_num_threads(args.threads)
-    lib = TerrainLibrary.load(args.library)
-    unknown = args.unknown_below
-    if unknown is None:
-        unknown = float(getattr(cfg.pipeline, "cell_unknown_threshold", 0.0))
-    s = classify_archive(
-        args.inputs, lib, args.out, cfg.classifier, cfg.preprocess, batch_cells=args.batch_cells,
-        num_workers=args.workers, overlays=not args.no_overlays, overlay_scale=args.overlay_scale, resume=not args.restart,
-        unknown_below=unknown, method=args.method,
-    )
+    before = torch.get_num_threads()
+    if threads:
+        # With workers, this process only classifies and writes; more torch
+        # threads would spin on the cores the workers need.
+        torch.set_num_threads(threads)
+    try:
+        lib = TerrainLibrary.load(args.library)
+        unknown = args.unknown_below
+        if unknown is None:
+            unknown = float(getattr(cfg.pipeline, "cell_unknown_threshold", 0.0))
+        s = classify_archive(
+            args.inputs, lib, args.out, cfg.classifier, cfg.preprocess, batch_cells=args.batch_cells,
+            num_workers=workers, overlays=not args.no_overlays, overlay_scale=args.overlay_scale,
+            resume=not args.restart, unknown_below=unknown, method=args.method,
+        )
+    finally:
+        torch.set_num_threads(before)
     d = s.as_dict()
     share = ", ".join(f"{k} {100 * v:.1f}%" for k, v in d["class_share"].items())
     print(f"asas classify: {d['images']} images ({d['already_done']} already done), {d['cells']} cells in "
