@@ -306,7 +306,7 @@ def _textons_parallel(raw, row0, col0, h, w, n_oriented, n_orient, textons, half
 
 
 def mr8_texton_histograms(packed: torch.Tensor, rows: slice, cols: slice, n_oriented: int, n_orient: int,
-                          textons: torch.Tensor) -> torch.Tensor:
+                          textons: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
     """Texton histograms straight from the packed complex MR8 filter outputs.
 
     Args:
@@ -320,6 +320,12 @@ def mr8_texton_histograms(packed: torch.Tensor, rows: slice, cols: slice, n_orie
         n_orient: orientations per scale.
         textons: ``(k, 2 + 2 * scales)`` centres, in the MR8 response order
             (Gaussian, LoG, max |edge| per scale, max |bar| per scale).
+
+        out: optional contiguous ``(B, k)`` tensor of the input's float
+            dtype to write into (a slice of one result buffer: a small result
+            allocated between the large FFT temporaries of every sub-batch
+            kept glibc from reusing their memory, measured 2.2 GB of RSS for
+            2,048 cells instead of 0.5 GB).
 
     Returns:
         ``(B, k)`` histograms of the nearest texton of each pixel, summing to 1
@@ -339,7 +345,14 @@ def mr8_texton_histograms(packed: torch.Tensor, rows: slice, cols: slice, n_orie
     half_sq = (0.5 * (t * t).sum(1)).astype(t.dtype)
     if n_oriented % 2:
         raise ValueError(f"mr8_texton_histograms: expected an even number of oriented filters, got {n_oriented}")
-    out = np.zeros((raw.shape[0], t.shape[0]), raw.dtype)
+    if out is None:
+        out = torch.zeros((raw.shape[0], t.shape[0]), dtype=torch.float64 if raw.dtype == np.float64 else torch.float32)
+    if out.shape != (raw.shape[0], t.shape[0]) or not out.is_contiguous() or out.numpy().dtype != raw.dtype:
+        raise ValueError(f"mr8_texton_histograms: out must be a contiguous {(raw.shape[0], t.shape[0])} tensor "
+                         f"of {raw.dtype}, got {tuple(out.shape)} {out.dtype}")
+    counts = out.numpy()
+    counts[:] = 0.0
     _run(_textons_serial, _textons_parallel, raw.shape[0], raw, rows.start, cols.start, h, w, n_oriented, n_orient,
-         t, half_sq, out)
-    return torch.from_numpy(out / raw.dtype.type(h * w))
+         t, half_sq, counts)
+    counts /= raw.dtype.type(h * w)
+    return out

@@ -287,12 +287,14 @@ class Textons(Descriptor):
         fb = self.mr8.bank(h, w)
         sub = max(1, _FFT_BUDGET // (fb.spectrum.shape[0] * fb.size[0] * fb.size[1] * 8))
         n_oriented = 2 * len(self.scales) * self.mr8.n_orientations
-        parts = []
+        dtype = torch.float64 if cells.dtype == torch.float64 else torch.float32
+        hist = torch.empty((cells.shape[0], self.n_textons), dtype=dtype)  # one buffer (see mr8_texton_histograms)
         for i in range(0, cells.shape[0], sub):
             packed, rows = correlate_fft_packed(cells[i : i + sub], fb)
-            parts.append(mr8_texton_histograms(packed, rows, slice(0, w), n_oriented, self.mr8.n_orientations,
-                                               self.textons))
-        return torch.cat(parts).to(cells.dtype)
+            mr8_texton_histograms(packed, rows, slice(0, w), n_oriented, self.mr8.n_orientations, self.textons,
+                                  out=hist[i : i + sub])
+            del packed  # before the next sub-batch allocates its own
+        return hist.to(cells.dtype)
 
     def describe_image(self, images, cell_size):
         self._check_fitted()
