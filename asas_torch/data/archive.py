@@ -45,9 +45,9 @@ _PDS_LABELS = (".lbl", ".xml")
 def _prefetched(dataset, ahead: int) -> Iterator[dict]:
     """``dataset[0], dataset[1], ...`` in order, read by one background
     thread that stays at most ``ahead`` images in front (memory stays
-    bounded). Measured on 500x500 PNGs: decoding overlapped with describing
-    and classifying lifts ``asas classify`` from 42% to about 60% of the
-    bare decode rate on two cores."""
+    bounded). Measured on 500x500 PNGs, two cores: decoding overlapped with
+    describing and classifying lifted ``asas classify --workers 0`` from 42%
+    to about 50% of the bare decode rate (worker processes do better)."""
     from collections import deque
     from concurrent.futures import ThreadPoolExecutor
 
