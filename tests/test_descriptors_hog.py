@@ -47,7 +47,7 @@ def backend(request, monkeypatch):
 
     hog_module = importlib.import_module("asas_torch.descriptors.hog")  # the package exports hog()
     if request.param == "torch":
-        monkeypatch.setattr(hog_module, "_orientation_hist", hog_module._orientation_hist_torch)
+        monkeypatch.setattr(hog_module, "_use_cpu_kernel", lambda x: False)
     return request.param
 
 
@@ -132,6 +132,19 @@ class TestHOGKernel:
             a32, b32 = orientation_sums(x.float(), n), _orientation_hist_torch(x.float(), n)
             assert a32.dtype == torch.float32
             assert rel_err(a32.numpy(), b32.numpy()) < 1e-5
+
+    def test_several_scales_in_one_call(self):
+        from asas_torch.descriptors._cpu_kernels import hog_histograms, orientation_sums
+
+        imgs = [torch.rand(40, 50, 50), torch.rand(40, 12, 12), torch.rand(40, 8, 3)]
+        out = hog_histograms(imgs, 8, [0.5, 1.0, 2.0])
+        assert out.shape == (40, 3, 8) and out.dtype == torch.float32
+        for s, (img, f) in enumerate(zip(imgs, [0.5, 1.0, 2.0])):
+            assert torch.allclose(out[:, s], orientation_sums(img, 8) * f, rtol=1e-6, atol=1e-7)
+        with pytest.raises(ValueError, match="share dtype and batch size"):
+            hog_histograms([torch.rand(4, 5, 5), torch.rand(3, 5, 5)], 8, [1.0, 1.0])
+        with pytest.raises(ValueError, match="at least 2x2"):
+            hog_histograms([torch.rand(4, 1, 5)], 8, [1.0])
 
     def test_serial_equals_parallel(self):
         from asas_torch.descriptors._cpu_kernels import orientation_sums

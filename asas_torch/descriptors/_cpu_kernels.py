@@ -32,12 +32,13 @@ exactly as :func:`asas_torch.descriptors.hog._gradients`.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 
 import numba
 import numpy as np
 import torch
 
-__all__ = ["orientation_sums", "gabor_mean_magnitudes"]
+__all__ = ["hog_histograms", "orientation_sums", "gabor_mean_magnitudes", "mr8_texton_histograms"]
 
 _OPTS = dict(cache=True, nogil=True, boundscheck=False, error_model="numpy",
              # Reassociation lets the reductions vectorise; no flag that
@@ -46,58 +47,75 @@ _OPTS = dict(cache=True, nogil=True, boundscheck=False, error_model="numpy",
 
 
 @numba.njit(**_OPTS)
-def _cell_sums(im, cb, sb, dxs, dys, mags, out):  # pragma: no cover - compiled
+def _cell_hist(im, cb, sb, dxs, dys, mags, dst, scale):  # pragma: no cover - compiled
+    # One image (m, n) -> dst[:K] = its K bins times ``scale``. dxs, dys, mags:
+    # flat scratch of at least m * n.
     m, n = im.shape
+    npx = m * n
     zero = im[0, 0] - im[0, 0]
     for r in range(m):
         r0 = r - 1 if r > 0 else 0
         r1 = r + 1 if r < m - 1 else m - 1
+        base = r * n
         for c in range(n):
-            dys[r, c] = im[r1, c] - im[r0, c]
-        dxs[r, 0] = im[r, 1] - im[r, 0]
+            dys[base + c] = im[r1, c] - im[r0, c]
+        dxs[base] = im[r, 1] - im[r, 0]
         for c in range(1, n - 1):
-            dxs[r, c] = im[r, c + 1] - im[r, c - 1]
-        dxs[r, n - 1] = im[r, n - 1] - im[r, n - 2]
-    fx = dxs.reshape(m * n)
-    fy = dys.reshape(m * n)
+            dxs[base + c] = im[r, c + 1] - im[r, c - 1]
+        dxs[base + n - 1] = im[r, n - 1] - im[r, n - 2]
     total = zero
-    for j in range(m * n):
-        dx = fx[j]
-        dy = fy[j]
+    for j in range(npx):
+        dx = dxs[j]
+        dy = dys[j]
         mg = math.sqrt(dx * dx + dy * dy)
         flip = (dy < 0) | ((dy == 0) & (dx < 0))
-        fx[j] = -dx if flip else dx
-        fy[j] = -dy if flip else dy
+        dxs[j] = -dx if flip else dx
+        dys[j] = -dy if flip else dy
         mags[j] = mg
         total += mg
-    out[0] = total
-    for k in range(cb.shape[0]):
+    k_count = cb.shape[0]
+    first = zero
+    prev = zero
+    for k in range(k_count):
         ck = cb[k]
         sk = sb[k]
         s = zero
-        for j in range(m * n):
-            s += mags[j] if ck * fy[j] - sk * fx[j] >= 0 else zero
-        out[k + 1] = s
+        for j in range(npx):
+            s += mags[j] if ck * dys[j] - sk * dxs[j] >= 0 else zero
+        if k == 0:
+            first = s
+        else:
+            # bin k = S_{k-1} - S_k (float64: the difference of two sums);
+            # rounding can leave -1e-8 in an empty bin.
+            dst[k] = max(float(prev) - float(s), 0.0) * scale
+        prev = s
+    dst[0] = max(float(total) - float(first) + float(prev), 0.0) * scale
 
 
 @numba.njit(**_OPTS)
-def _sums_serial(img, cb, sb, out):  # pragma: no cover - compiled
-    b, m, n = img.shape
-    dxs = np.empty((m, n), img.dtype)
-    dys = np.empty((m, n), img.dtype)
-    mags = np.empty(m * n, img.dtype)
-    for i in range(b):
-        _cell_sums(img[i], cb, sb, dxs, dys, mags, out[i])
+def _hog_serial(imgs, cb, sb, scales, out):  # pragma: no cover - compiled
+    size = 0
+    for s in range(len(imgs)):
+        size = max(size, imgs[s].shape[1] * imgs[s].shape[2])
+    dxs = np.empty(size, imgs[0].dtype)
+    dys = np.empty(size, imgs[0].dtype)
+    mags = np.empty(size, imgs[0].dtype)
+    for i in range(out.shape[0]):
+        for s in range(len(imgs)):
+            _cell_hist(imgs[s][i], cb, sb, dxs, dys, mags, out[i, s], scales[s])
 
 
 @numba.njit(parallel=True, **_OPTS)
-def _sums_parallel(img, cb, sb, out):  # pragma: no cover - compiled
-    b, m, n = img.shape
-    for i in numba.prange(b):
-        dxs = np.empty((m, n), img.dtype)
-        dys = np.empty((m, n), img.dtype)
-        mags = np.empty(m * n, img.dtype)
-        _cell_sums(img[i], cb, sb, dxs, dys, mags, out[i])
+def _hog_parallel(imgs, cb, sb, scales, out):  # pragma: no cover - compiled
+    size = 0
+    for s in range(len(imgs)):
+        size = max(size, imgs[s].shape[1] * imgs[s].shape[2])
+    for i in numba.prange(out.shape[0]):
+        dxs = np.empty(size, imgs[0].dtype)
+        dys = np.empty(size, imgs[0].dtype)
+        mags = np.empty(size, imgs[0].dtype)
+        for s in range(len(imgs)):
+            _cell_hist(imgs[s][i], cb, sb, dxs, dys, mags, out[i, s], scales[s])
 
 
 #: Below this many cells the serial kernel is used (thread start-up costs
@@ -114,31 +132,50 @@ def _run(serial, parallel, n_cells: int, *args) -> None:
         serial(*args)
 
 
-def orientation_sums(img: torch.Tensor, n_orientations: int) -> torch.Tensor:
-    """``(B, m, n)`` CPU images -> ``(B, n_orientations)`` magnitude sums per bin.
-
-    Same definition as the torch path of :mod:`asas_torch.descriptors.hog`
-    (replicated borders, centralised bins, bin 0 wrapping around 180 deg,
-    a gradient on an edge goes to the upper bin as with ``np.histogram``).
-    Runs on ``torch.get_num_threads()`` cores (the serial kernel for one
-    thread, so a forked worker never starts a thread pool).
-    """
-    x = img.detach().contiguous().numpy()
-    if x.shape[1] < 2 or x.shape[2] < 2:
-        raise ValueError(f"orientation_sums: images must be at least 2x2, got {tuple(x.shape[1:])}")
+@lru_cache(maxsize=16)
+def _edges(n_orientations: int, dtype: str):
     width = math.pi / n_orientations
     edges = width / 2 + width * np.arange(n_orientations)
-    cb, sb = np.cos(edges).astype(x.dtype), np.sin(edges).astype(x.dtype)
-    out = np.empty((x.shape[0], n_orientations + 1), x.dtype)
-    _run(_sums_serial, _sums_parallel, x.shape[0], x, cb, sb, out)
-    s = out.astype(np.float64)
-    total, above = s[:, 0], s[:, 1:]
-    hist = np.empty((x.shape[0], n_orientations))
-    hist[:, 0] = total - above[:, 0] + above[:, -1]
-    hist[:, 1:] = above[:, :-1] - above[:, 1:]
-    # Rounding of the differences can leave -1e-8 in an empty bin.
-    np.maximum(hist, 0.0, out=hist)
-    return torch.from_numpy(hist).to(img.dtype)
+    return np.cos(edges).astype(dtype), np.sin(edges).astype(dtype)
+
+
+def hog_histograms(images, n_orientations: int, scales) -> torch.Tensor:
+    """Orientation histograms of several images per cell, in one call.
+
+    Args:
+        images: ``S`` CPU tensors ``(B, m_s, n_s)`` of one float dtype (the
+            cells at each HOG scale), each at least 2x2.
+        n_orientations: bins ``K``.
+        scales: ``S`` factors applied to each image's bins (``1 / (m_s n_s)``
+            for the per-pixel mean, 1 for the sum).
+
+    Returns:
+        ``(B, S, K)`` magnitude sums per bin (times the factor), in the
+        images' dtype. Same definition as the torch path of
+        :mod:`asas_torch.descriptors.hog` (replicated borders, centralised
+        bins, bin 0 wrapping around 180 deg, a gradient on an edge goes to
+        the upper bin as with ``np.histogram``).
+    """
+    arrays = tuple(np.ascontiguousarray(t.detach().numpy()) for t in images)
+    if not arrays:
+        raise ValueError("hog_histograms: no images given")
+    if len({a.dtype for a in arrays}) != 1 or len({a.shape[0] for a in arrays}) != 1:
+        raise ValueError(f"hog_histograms: images must share dtype and batch size, got "
+                         f"{[(a.dtype, a.shape) for a in arrays]}")
+    if any(a.shape[1] < 2 or a.shape[2] < 2 for a in arrays):
+        raise ValueError(f"hog_histograms: images must be at least 2x2, got {[a.shape[1:] for a in arrays]}")
+    dtype = arrays[0].dtype
+    cb, sb = _edges(n_orientations, dtype.str)
+    factors = np.asarray(scales, dtype=np.float64)
+    out = np.empty((arrays[0].shape[0], len(arrays), n_orientations), dtype)
+    _run(_hog_serial, _hog_parallel, out.shape[0], arrays, cb, sb, factors, out)
+    return torch.from_numpy(out)
+
+
+def orientation_sums(img: torch.Tensor, n_orientations: int) -> torch.Tensor:
+    """``(B, m, n)`` CPU images -> ``(B, n_orientations)`` magnitude sums per
+    bin (one scale of :func:`hog_histograms`)."""
+    return hog_histograms((img,), n_orientations, (1.0,))[:, 0]
 
 
 # --------------------------------------------------------------------------

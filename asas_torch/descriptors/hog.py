@@ -75,25 +75,33 @@ def _hog_block(x, rows, cols_all, widths, identity, n_orientations, magnitude):
     if not any(identity):
         x = x - x[:, :1, :1]
     t = torch.matmul(x, cols_all) if widths else None  # (b, h, sum of widths)
-    hists = []
+    smalls = []
     k = start = 0
     for same in identity:
         if same:
-            small = x
+            smalls.append(x)
         else:
-            small = torch.matmul(rows[k], t[:, :, start : start + widths[k]])  # (b, m_h, m_w)
+            smalls.append(torch.matmul(rows[k], t[:, :, start : start + widths[k]]))  # (b, m_h, m_w)
             start += widths[k]
             k += 1
-        hst = _orientation_hist(small, n_orientations)
-        if magnitude == "mean":
-            hst = hst / float(small.shape[1] * small.shape[2])
-        hists.append(hst)
-    out = torch.stack(hists, 1)
+    factors = [1.0 / (s.shape[1] * s.shape[2]) if magnitude == "mean" else 1.0 for s in smalls]
+    if _use_cpu_kernel(x):
+        from ._cpu_kernels import hog_histograms
+
+        out = hog_histograms(smalls, n_orientations, factors)  # every scale in one call
+    else:
+        out = torch.stack([_orientation_hist_torch(s, n_orientations) * f for s, f in zip(smalls, factors)], 1)
     if any(identity):
-        constant = hists[identity.index(True)].sum(1) == 0
+        constant = out[:, identity.index(True)].sum(1) == 0
         if bool(constant.any()):
             out[constant] = 0.0
     return out
+
+
+def _use_cpu_kernel(x: torch.Tensor) -> bool:
+    """The fused kernel of :mod:`._cpu_kernels` on the CPU without autograd;
+    the torch ops of :func:`_orientation_hist_torch` otherwise."""
+    return x.device.type == "cpu" and not (torch.is_grad_enabled() and x.requires_grad)
 
 
 def _gradients(img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -116,21 +124,9 @@ def _gradients(img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return dx, dy
 
 
-def _orientation_hist(img: torch.Tensor, n_orientations: int) -> torch.Tensor:
-    """``(B, m, n)`` images -> ``(B, n_orientations)`` magnitude sums.
-
-    On the CPU (without autograd) the fused kernel of :mod:`._cpu_kernels`;
-    elsewhere the same definition in torch ops (:func:`_orientation_hist_torch`).
-    """
-    if img.device.type == "cpu" and not (torch.is_grad_enabled() and img.requires_grad):
-        from ._cpu_kernels import orientation_sums
-
-        return orientation_sums(img, n_orientations)
-    return _orientation_hist_torch(img, n_orientations)
-
-
 def _orientation_hist_torch(img: torch.Tensor, n_orientations: int) -> torch.Tensor:
-    """Torch ops for :func:`_orientation_hist` (any device, differentiable)."""
+    """``(B, m, n)`` images -> ``(B, n_orientations)`` magnitude sums, as torch
+    ops (any device, differentiable; the CPU runs the fused kernel instead)."""
     dx, dy = _gradients(img)
     mag = torch.sqrt(torch.addcmul(dx * dx, dy, dy)).flatten(1)  # 2x faster than hypot here
     # Folded orientation: atan(dy / dx) equals atan2(dy, dx) modulo pi, which
