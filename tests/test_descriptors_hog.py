@@ -47,7 +47,7 @@ def backend(request, monkeypatch):
 
     hog_module = importlib.import_module("asas_torch.descriptors.hog")  # the package exports hog()
     if request.param == "torch":
-        monkeypatch.setattr(hog_module, "_use_cpu_kernel", lambda x: False)
+        monkeypatch.setattr(hog_module, "fused_cpu", lambda x: False)
     return request.param
 
 

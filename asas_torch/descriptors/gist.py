@@ -11,7 +11,7 @@ import numpy as np
 import torch
 
 from ._base import Descriptor
-from ._checks import check_cells, check_option, check_scales
+from ._checks import check_cells, check_option, check_scales, fused_cpu
 from .filters import DIRECT_MAX_KERNEL, FFTBank, correlate_direct, correlate_fft, correlation_matrix, fft_bank_for, gabor_bank
 from .rotation import RI_MODES, rotate_invariant
 
@@ -121,7 +121,7 @@ def _recombined_mean_abs(prod: torch.Tensor, bs: int, h: int, w: int, n: int, pa
     (without autograd) one fused pass (:mod:`._cpu_kernels`); elsewhere
     torch ops (:func:`_recombined_mean_abs_torch`).
     """
-    if prod.device.type == "cpu" and not (torch.is_grad_enabled() and prod.requires_grad):
+    if fused_cpu(prod):
         from ._cpu_kernels import gabor_mean_magnitudes
 
         return gabor_mean_magnitudes(prod, bs, w, n)

@@ -14,7 +14,7 @@ import torch
 import torch.nn.functional as F
 
 from ._base import Descriptor
-from ._checks import check_cells, check_option, check_scales
+from ._checks import check_cells, check_option, check_scales, fused_cpu
 from .filters import resize_matrix
 from .rotation import RI_MODES, rotate_invariant
 
@@ -85,7 +85,7 @@ def _hog_block(x, rows, cols_all, widths, identity, n_orientations, magnitude):
             start += widths[k]
             k += 1
     factors = [1.0 / (s.shape[1] * s.shape[2]) if magnitude == "mean" else 1.0 for s in smalls]
-    if _use_cpu_kernel(x):
+    if fused_cpu(x):
         from ._cpu_kernels import hog_histograms
 
         out = hog_histograms(smalls, n_orientations, factors)  # every scale in one call
@@ -96,12 +96,6 @@ def _hog_block(x, rows, cols_all, widths, identity, n_orientations, magnitude):
         if bool(constant.any()):
             out[constant] = 0.0
     return out
-
-
-def _use_cpu_kernel(x: torch.Tensor) -> bool:
-    """The fused kernel of :mod:`._cpu_kernels` on the CPU without autograd;
-    the torch ops of :func:`_orientation_hist_torch` otherwise."""
-    return x.device.type == "cpu" and not (torch.is_grad_enabled() and x.requires_grad)
 
 
 def _gradients(img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

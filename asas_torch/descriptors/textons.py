@@ -10,7 +10,7 @@ from __future__ import annotations
 import torch
 
 from ._base import Descriptor
-from ._checks import NotFittedError, check_cells, check_option, check_scales
+from ._checks import NotFittedError, check_cells, check_option, check_scales, fused_cpu
 from .filters import MR8_SUPPORT, FFTBank, correlate_direct, correlate_fft, correlate_fft_packed, fft_bank_for, mr8_bank
 
 __all__ = ["MR8", "mr8_responses", "TextonDictionary", "Textons", "texton_histogram"]
@@ -266,7 +266,7 @@ class Textons(Descriptor):
         return super().forward(cells)
 
     def _describe(self, cells):
-        if cells.device.type == "cpu" and not (torch.is_grad_enabled() and cells.requires_grad):
+        if fused_cpu(cells):
             return self._describe_fused(cells)
         # Sub-batches: the responses (8 per pixel) and the pixel-to-texton
         # distances (k per pixel) of a whole 2,048-cell chunk would take ~0.8 GB.
