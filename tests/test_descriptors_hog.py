@@ -117,11 +117,17 @@ class TestHOGReference:
             assert int(d[0].argmax()) == expected_bin, deg
 
 
+def orientation_sums(img, n):
+    """One scale through the fused kernel: ``(B, m, n)`` -> ``(B, n)``."""
+    from asas_torch.descriptors._cpu_kernels import hog_histograms
+
+    return hog_histograms((img,), n, (1.0,))[:, 0]
+
+
 class TestHOGKernel:
     """The fused CPU kernel against the torch ops of the same definition."""
 
     def test_equals_torch_ops(self):
-        from asas_torch.descriptors._cpu_kernels import orientation_sums
         from asas_torch.descriptors.hog import _orientation_hist_torch
 
         x = torch.from_numpy(textured_cells(40, seed=11, size=33))
@@ -134,7 +140,7 @@ class TestHOGKernel:
             assert rel_err(a32.numpy(), b32.numpy()) < 1e-5
 
     def test_several_scales_in_one_call(self):
-        from asas_torch.descriptors._cpu_kernels import hog_histograms, orientation_sums
+        from asas_torch.descriptors._cpu_kernels import hog_histograms
 
         imgs = [torch.rand(40, 50, 50), torch.rand(40, 12, 12), torch.rand(40, 8, 3)]
         out = hog_histograms(imgs, 8, [0.5, 1.0, 2.0])
@@ -147,8 +153,6 @@ class TestHOGKernel:
             hog_histograms([torch.rand(4, 1, 5)], 8, [1.0])
 
     def test_serial_equals_parallel(self):
-        from asas_torch.descriptors._cpu_kernels import orientation_sums
-
         x = torch.rand(64, 20, 17)
         threads = torch.get_num_threads()
         try:

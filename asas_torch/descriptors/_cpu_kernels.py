@@ -38,7 +38,7 @@ import numba
 import numpy as np
 import torch
 
-__all__ = ["hog_histograms", "orientation_sums", "gabor_mean_magnitudes", "mr8_texton_histograms"]
+__all__ = ["hog_histograms", "gabor_mean_magnitudes", "mr8_texton_histograms"]
 
 _OPTS = dict(cache=True, nogil=True, boundscheck=False, error_model="numpy",
              # Reassociation lets the reductions vectorise; no flag that
@@ -170,12 +170,6 @@ def hog_histograms(images, n_orientations: int, scales) -> torch.Tensor:
     out = np.empty((arrays[0].shape[0], len(arrays), n_orientations), dtype)
     _run(_hog_serial, _hog_parallel, out.shape[0], arrays, cb, sb, factors, out)
     return torch.from_numpy(out)
-
-
-def orientation_sums(img: torch.Tensor, n_orientations: int) -> torch.Tensor:
-    """``(B, m, n)`` CPU images -> ``(B, n_orientations)`` magnitude sums per
-    bin (one scale of :func:`hog_histograms`)."""
-    return hog_histograms((img,), n_orientations, (1.0,))[:, 0]
 
 
 # --------------------------------------------------------------------------
