@@ -12,8 +12,13 @@ in the same run.
    a fresh process) for the archive and for a quarter of it, to show it does
    not grow with the archive.
 
+The archive has 2,000 images in both modes: that is the size the target is
+set for (issue 4), and the fixed start-up of a run (forking the workers,
+each loading the compiled descriptor kernels: about 0.6 s of a 3 s run at
+400 images) would otherwise weigh more than the per-image work.
+
 Usage:
-    python scripts/bench_classify.py --quick      # 100k queries, 400 images
+    python scripts/bench_classify.py --quick      # 100k queries, 2,000 images (under a minute)
     python scripts/bench_classify.py              # 1M queries, 2,000 images
 """
 
@@ -184,9 +189,9 @@ def bench_archive(n_images: int, workdir: Path, workers: int = 0, overlays: bool
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="100k queries and 400 images")
+    ap.add_argument("--quick", action="store_true", help="100k k-NN queries instead of 1M (the archive stays 2,000 images)")
     ap.add_argument("--queries", type=int, help="k-NN queries (default 1,000,000; quick 100,000)")
-    ap.add_argument("--images", type=int, help="archive images (default 2,000; quick 400)")
+    ap.add_argument("--images", type=int, default=2_000, help="archive images (default 2,000, also with --quick)")
     ap.add_argument("--skip-knn", action="store_true")
     ap.add_argument("--repeats", type=int, default=2, help="interleaved k-NN repeats, best of each (default 2)")
     ap.add_argument("--workers", type=int, default=None,
@@ -204,7 +209,7 @@ def main(argv=None) -> int:
     if not args.threads and args.workers > 0:
         args.threads = 1
     n_q = args.queries or (100_000 if args.quick else 1_000_000)
-    n_img = args.images or (400 if args.quick else 2_000)
+    n_img = args.images
     results: dict = {}
     if not args.skip_knn:
         r = bench_knn(n_q, repeats=args.repeats)

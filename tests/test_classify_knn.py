@@ -51,6 +51,76 @@ class TestKNNSearch:
             knn_search(torch.zeros(1, 3), torch.zeros(3, 2), k=1)
 
 
+    def test_nonfinite_queries_are_refused(self):
+        with pytest.raises(ValueError, match="queries: descriptors contain NaN or inf"):
+            knn_search(torch.tensor([[0.0, float("nan")]]), torch.zeros(3, 2), k=1)
+
+    def test_fused_selection_equals_torch_two_stage(self, monkeypatch):
+        """The compiled second stage (CPU) returns what the torch ops of the
+        same two-stage selection return, on data with many exact ties."""
+        import asas_torch.classify.knn as knn_module
+
+        g = torch.Generator().manual_seed(5)
+        lib = torch.randint(0, 4, (3001, 6), generator=g).float()  # ties everywhere
+        q = torch.randint(0, 4, (700, 6), generator=g).float()
+        fused = knn_search(q, lib, 25, exact=False)
+        monkeypatch.setattr(knn_module, "fused_cpu", lambda t: False)
+        plain = knn_search(q, lib, 25, exact=False)
+        assert torch.allclose(fused[0], plain[0])
+        # Equal distances in either order are both right; the sorted
+        # distances agree, and every returned index is at its distance.
+        sq = ((lib[fused[1]] - q[:, None]) ** 2).sum(2).sqrt()
+        assert torch.allclose(sq, fused[0], atol=1e-5)
+
+
+class TestSmallestKGrouped:
+    """The compiled k-smallest selection against torch.topk."""
+
+    @pytest.mark.parametrize("n_groups,m,k", [(50, 8, 25), (25, 4, 25), (40, 1, 3), (7, 30, 1)])
+    def test_equals_topk(self, n_groups, m, k):
+        from asas_torch.descriptors._cpu_kernels import smallest_k_grouped
+
+        g = torch.Generator().manual_seed(n_groups * m + k)
+        d = torch.randn(90, n_groups * m, generator=g)
+        d[:, -3:] = float("inf")  # padding columns
+        vals, idx = smallest_k_grouped(d, d.view(90, m, n_groups).amin(1), k)
+        ref_v, ref_i = d.topk(k, dim=1, largest=False, sorted=True)
+        assert torch.equal(vals, ref_v) and torch.equal(idx, ref_i)
+
+    def test_ties_go_to_the_lower_column(self):
+        from asas_torch.descriptors._cpu_kernels import smallest_k_grouped
+
+        g = torch.Generator().manual_seed(1)
+        d = torch.randint(0, 5, (60, 200), generator=g).float()
+        vals, idx = smallest_k_grouped(d, d.view(60, 10, 20).amin(1), 12)
+        # Stable sort by value: equal values keep their column order.
+        ref_v, ref_i = d.sort(dim=1, stable=True)
+        assert torch.equal(vals, ref_v[:, :12]) and torch.equal(idx, ref_i[:, :12])
+
+    def test_serial_equals_parallel(self):
+        from asas_torch.descriptors._cpu_kernels import smallest_k_grouped
+
+        d = torch.rand(100, 600, generator=torch.Generator().manual_seed(2))
+        gm = d.view(100, 20, 30).amin(1)
+        threads = torch.get_num_threads()
+        try:
+            torch.set_num_threads(1)
+            one = smallest_k_grouped(d, gm, 25)
+            torch.set_num_threads(2)
+            two = smallest_k_grouped(d, gm, 25)
+        finally:
+            torch.set_num_threads(threads)
+        assert torch.equal(one[0], two[0]) and torch.equal(one[1], two[1])
+
+    def test_bad_shapes_are_refused(self):
+        from asas_torch.descriptors._cpu_kernels import smallest_k_grouped
+
+        with pytest.raises(ValueError, match="do not fit"):
+            smallest_k_grouped(torch.rand(4, 10), torch.rand(4, 3), 2)
+        with pytest.raises(ValueError, match="do not fit"):
+            smallest_k_grouped(torch.rand(4, 10), torch.rand(4, 5), 6)
+
+
 class TestVote:
     def test_majority_and_share(self):
         pred, share = vote(torch.tensor([[0, 1, 1, 2, 1]]), 3)

@@ -15,7 +15,11 @@ elementwise ``min`` over contiguous rows), and the ``k`` groups with the
 smallest minima are the only ones that can hold any of the ``k`` nearest
 neighbours (an element smaller than the k-th smallest group minimum lies in a
 group whose minimum is smaller still). ``topk`` then runs over those ``k``
-groups only. With ``exact=True`` the winners' distances are recomputed
+groups only. On the CPU the second stage is one compiled pass per row
+(:func:`~asas_torch.descriptors._cpu_kernels.smallest_k_grouped`: the bound
+by quickselect over the group minima, then only the groups under it), over
+blocks of at most 512 queries so that a block's distances stay in cache.
+With ``exact=True`` the winners' distances are recomputed
 directly (``|q - l|^2`` on ``k`` rows) and re-sorted, so the returned order
 does not suffer from the cancellation of the expanded form.
 """
@@ -28,7 +32,14 @@ from typing import Any
 import numpy as np
 import torch
 
+from asas_torch.descriptors._checks import fused_cpu
+from asas_torch.descriptors._cpu_kernels import smallest_k_grouped
+
 __all__ = ["knn_search", "vote", "KNNClassifier", "loo_neighbors"]
+
+#: Query rows per distance block on the fused CPU path: 512 x 10,000
+#: distances (20 MB) measured fastest on two cores, against 256 and 1,024.
+_FUSED_ROWS = 512
 
 
 def _as_tensor(x: Any, name: str, dtype=torch.float32) -> torch.Tensor:
@@ -100,6 +111,8 @@ def knn_search(
         raise ValueError(f"k: must be between 1 and the library size {n}, got {k}")
     if chunk_size < 1:
         raise ValueError(f"chunk_size: must be >= 1, got {chunk_size}")
+    if queries.numel() and not torch.isfinite(queries).all():
+        raise ValueError("queries: descriptors contain NaN or inf")
     m_rows = queries.shape[0]
     out_d = torch.empty(m_rows, k, dtype=torch.float32)
     out_i = torch.empty(m_rows, k, dtype=torch.int64)
@@ -121,7 +134,8 @@ def knn_search(
     lib_aug[:dim, :n] = library.T * -2.0
     lib_aug[dim, :] = float("inf")
     lib_aug[dim, :n] = sq
-    rows = min(chunk_size, m_rows)
+    fused = layout is not None and fused_cpu(queries) and fused_cpu(library)
+    rows = min(chunk_size, m_rows, _FUSED_ROWS if fused else chunk_size)
     buf = torch.empty(rows, width, dtype=torch.float32)
     q_aug = torch.ones(rows, dim + 1, dtype=torch.float32)
     with torch.no_grad():
@@ -134,6 +148,8 @@ def knn_search(
             torch.mm(qa, lib_aug, out=d)
             if layout is None:
                 part, idx = d.topk(k, dim=1, largest=False, sorted=True)
+            elif fused:
+                part, idx = smallest_k_grouped(d, d.view(b, m, g).amin(dim=1), k)
             else:
                 # (b, m, G): the strided groups are the columns of each row block.
                 group_min = d.view(b, m, g).amin(dim=1)

@@ -37,7 +37,6 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from scipy import ndimage
 import torch
 import torch.nn.functional as F
 
@@ -103,6 +102,9 @@ def _smooth_field(rng: np.random.Generator, height: int, width: int, scale: floa
     """A zero-mean, unit-variance random field with correlation length about
     ``scale`` pixels (white noise on a coarse grid, smoothed, upsampled
     bicubically)."""
+    from scipy import ndimage  # here, not at the top: it costs 0.3 s to import, and
+    # importing asas_torch.data (every `asas classify`) should not pay that.
+
     gh = max(4, int(math.ceil(height / scale)) + 1)
     gw = max(4, int(math.ceil(width / scale)) + 1)
     coarse = ndimage.gaussian_filter(rng.standard_normal((gh, gw)), 0.7, mode="wrap")
@@ -115,6 +117,8 @@ def _smooth_field(rng: np.random.Generator, height: int, width: int, scale: floa
 
 
 def _grain(rng: np.random.Generator, height: int, width: int, sigma: float = 0.7) -> np.ndarray:
+    from scipy import ndimage
+
     g = ndimage.gaussian_filter(rng.standard_normal((height, width)), sigma)
     return g / (g.std() + 1e-12)
 
@@ -174,6 +178,8 @@ def _gravel(rng, h, w, p: TextureParams, where: np.ndarray | None = None) -> np.
     level = rng.uniform(*p.gravel_pebble_level, n)
     if where is not None:
         # Only pebbles near the gravel region are drawn (the rest would be masked away).
+        from scipy import ndimage
+
         grown = ndimage.binary_dilation(where, iterations=6)
         keep = grown[np.clip(cy.astype(int), 0, h - 1), np.clip(cx.astype(int), 0, w - 1)]
         cy, cx, a, b, ang, level = cy[keep], cx[keep], a[keep], b[keep], ang[keep], level[keep]
