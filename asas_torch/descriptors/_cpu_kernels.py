@@ -48,22 +48,32 @@ _OPTS = dict(cache=True, nogil=True, boundscheck=False, error_model="numpy",
 
 
 @numba.njit(**_OPTS)
-def _cell_hist(im, cb, sb, dxs, dys, mags, dst, scale):  # pragma: no cover - compiled
-    # One image (m, n) -> dst[:K] = its K bins times ``scale``. dxs, dys, mags:
-    # flat scratch of at least m * n.
-    m, n = im.shape
-    npx = m * n
-    zero = im[0, 0] - im[0, 0]
+def _sub(a, b, out):  # pragma: no cover - compiled
+    for j in range(out.shape[0]):
+        out[j] = a[j] - b[j]
+
+
+@numba.njit(**_OPTS)
+def _cell_hist(f, n, cb, sb, dxs, dys, mags, dst, scale):  # pragma: no cover - compiled
+    # One image, flat (m * n,) with rows of n -> dst[:K] = its K bins times
+    # ``scale``. dxs, dys, mags: flat scratch of at least m * n.
+    # The differences run over the whole image through shifted views, every
+    # index a bare loop counter: an index like ``j - n`` makes Numba check
+    # for negative (wrap-around) indices on each access, which kept this
+    # pass scalar and three times slower.
+    npx = f.shape[0]
+    m = npx // n
+    zero = f[0] - f[0]
+    if m > 2:
+        _sub(f[2 * n :], f[: npx - 2 * n], dys[n : npx - n])
+    _sub(f[n : 2 * n], f[:n], dys[:n])  # replicated borders: one-sided
+    _sub(f[npx - n : npx], f[npx - 2 * n : npx - n], dys[npx - n : npx])
+    if n > 2:
+        _sub(f[2:], f[: npx - 2], dxs[1 : npx - 1])  # row ends are fixed below
     for r in range(m):
-        r0 = r - 1 if r > 0 else 0
-        r1 = r + 1 if r < m - 1 else m - 1
-        base = r * n
-        for c in range(n):
-            dys[base + c] = im[r1, c] - im[r0, c]
-        dxs[base] = im[r, 1] - im[r, 0]
-        for c in range(1, n - 1):
-            dxs[base + c] = im[r, c + 1] - im[r, c - 1]
-        dxs[base + n - 1] = im[r, n - 1] - im[r, n - 2]
+        e = r * n
+        dxs[e] = f[e + 1] - f[e]
+        dxs[e + n - 1] = f[e + n - 1] - f[e + n - 2]
     total = zero
     for j in range(npx):
         dx = dxs[j]
@@ -74,49 +84,67 @@ def _cell_hist(im, cb, sb, dxs, dys, mags, dst, scale):  # pragma: no cover - co
         dys[j] = -dy if flip else dy
         mags[j] = mg
         total += mg
+    # S_k into dst[k]: four edges per pass over the pixels (a third faster
+    # than one per pass: the pixels are read from memory half as often).
     k_count = cb.shape[0]
-    first = zero
-    prev = zero
-    for k in range(k_count):
+    k4 = k_count - k_count % 4
+    for k in range(0, k4, 4):
+        c0, c1, c2, c3 = cb[k], cb[k + 1], cb[k + 2], cb[k + 3]
+        s0, s1, s2, s3 = sb[k], sb[k + 1], sb[k + 2], sb[k + 3]
+        a0 = zero
+        a1 = zero
+        a2 = zero
+        a3 = zero
+        for j in range(npx):
+            dy = dys[j]
+            dx = dxs[j]
+            mg = mags[j]
+            a0 += mg if c0 * dy - s0 * dx >= 0 else zero
+            a1 += mg if c1 * dy - s1 * dx >= 0 else zero
+            a2 += mg if c2 * dy - s2 * dx >= 0 else zero
+            a3 += mg if c3 * dy - s3 * dx >= 0 else zero
+        dst[k], dst[k + 1], dst[k + 2], dst[k + 3] = a0, a1, a2, a3
+    for k in range(k4, k_count):
         ck = cb[k]
         sk = sb[k]
-        s = zero
+        a0 = zero
         for j in range(npx):
-            s += mags[j] if ck * dys[j] - sk * dxs[j] >= 0 else zero
-        if k == 0:
-            first = s
-        else:
-            # bin k = S_{k-1} - S_k (float64: the difference of two sums);
-            # rounding can leave -1e-8 in an empty bin.
-            dst[k] = max(float(prev) - float(s), 0.0) * scale
-        prev = s
-    dst[0] = max(float(total) - float(first) + float(prev), 0.0) * scale
+            a0 += mags[j] if ck * dys[j] - sk * dxs[j] >= 0 else zero
+        dst[k] = a0
+    # Bin k = S_{k-1} - S_k, in place from the top (float64: the difference
+    # of two sums; rounding can leave -1e-8 in an empty bin); bin 0 wraps.
+    first = float(dst[0])
+    last = float(dst[k_count - 1])
+    for k in range(k_count - 1, 0, -1):
+        dst[k] = max(float(dst[k - 1]) - float(dst[k]), 0.0) * scale
+    dst[0] = max(float(total) - first + last, 0.0) * scale
 
 
 @numba.njit(**_OPTS)
-def _hog_serial(imgs, cb, sb, scales, out):  # pragma: no cover - compiled
+def _hog_serial(imgs, widths, cb, sb, scales, out):  # pragma: no cover - compiled
+    # imgs: S flat (B, m_s * n_s) images, rows of widths[s].
     size = 0
     for s in range(len(imgs)):
-        size = max(size, imgs[s].shape[1] * imgs[s].shape[2])
+        size = max(size, imgs[s].shape[1])
     dxs = np.empty(size, imgs[0].dtype)
     dys = np.empty(size, imgs[0].dtype)
     mags = np.empty(size, imgs[0].dtype)
     for i in range(out.shape[0]):
         for s in range(len(imgs)):
-            _cell_hist(imgs[s][i], cb, sb, dxs, dys, mags, out[i, s], scales[s])
+            _cell_hist(imgs[s][i], widths[s], cb, sb, dxs, dys, mags, out[i, s], scales[s])
 
 
 @numba.njit(parallel=True, **_OPTS)
-def _hog_parallel(imgs, cb, sb, scales, out):  # pragma: no cover - compiled
+def _hog_parallel(imgs, widths, cb, sb, scales, out):  # pragma: no cover - compiled
     size = 0
     for s in range(len(imgs)):
-        size = max(size, imgs[s].shape[1] * imgs[s].shape[2])
+        size = max(size, imgs[s].shape[1])
     for i in numba.prange(out.shape[0]):
         dxs = np.empty(size, imgs[0].dtype)
         dys = np.empty(size, imgs[0].dtype)
         mags = np.empty(size, imgs[0].dtype)
         for s in range(len(imgs)):
-            _cell_hist(imgs[s][i], cb, sb, dxs, dys, mags, out[i, s], scales[s])
+            _cell_hist(imgs[s][i], widths[s], cb, sb, dxs, dys, mags, out[i, s], scales[s])
 
 
 #: Below this many cells the serial kernel is used (thread start-up costs
@@ -169,7 +197,9 @@ def hog_histograms(images, n_orientations: int, scales) -> torch.Tensor:
     cb, sb = _edges(n_orientations, dtype.str)
     factors = np.asarray(scales, dtype=np.float64)
     out = np.empty((arrays[0].shape[0], len(arrays), n_orientations), dtype)
-    _run(_hog_serial, _hog_parallel, out.shape[0], arrays, cb, sb, factors, out)
+    widths = np.asarray([a.shape[2] for a in arrays], dtype=np.int64)
+    flat = tuple(a.reshape(a.shape[0], -1) for a in arrays)
+    _run(_hog_serial, _hog_parallel, out.shape[0], flat, widths, cb, sb, factors, out)
     return torch.from_numpy(out)
 
 
