@@ -33,7 +33,6 @@ import numpy as np
 import torch
 
 from asas_torch.descriptors._checks import fused_cpu
-from asas_torch.descriptors._cpu_kernels import smallest_k_grouped
 
 __all__ = ["knn_search", "vote", "KNNClassifier", "loo_neighbors"]
 
@@ -135,6 +134,8 @@ def knn_search(
     lib_aug[dim, :] = float("inf")
     lib_aug[dim, :n] = sq
     fused = layout is not None and fused_cpu(queries) and fused_cpu(library)
+    if fused:  # imported here: Numba costs 0.3 s and 100 MB to load, so only when used
+        from asas_torch.descriptors._cpu_kernels import smallest_k_grouped
     rows = min(chunk_size, m_rows, _FUSED_ROWS if fused else chunk_size)
     buf = torch.empty(rows, width, dtype=torch.float32)
     q_aug = torch.ones(rows, dim + 1, dtype=torch.float32)
