@@ -126,7 +126,7 @@ def _overlay_rgb(small: np.ndarray, origins: np.ndarray, labels: np.ndarray, row
                  grid: tuple[int, int], table: np.ndarray, n_classes: int) -> np.ndarray:
     """The analysed region rebuilt from (downscaled) cells and tinted: one
     lookup per pixel in ``table`` (:func:`~asas_torch.viz.overlay.tint_table`,
-    flattened to ``(rows * 256, 3)``). ``small`` is ``(n, s', s')`` uint8
+    flattened to ``((C + 2) * 256, 3)``). ``small`` is ``(n, s', s')`` uint8
     grey cells; the result equals :func:`~asas_torch.viz.overlay.overlay_cells`
     on the rebuilt grey image."""
     sp = small.shape[1]

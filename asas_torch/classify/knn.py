@@ -136,7 +136,7 @@ def knn_search(
     fused = layout is not None and fused_cpu(queries) and fused_cpu(library)
     if fused:  # imported here: Numba costs 0.3 s and 100 MB to load, so only when used
         from asas_torch.descriptors._cpu_kernels import smallest_k_grouped
-    rows = min(chunk_size, m_rows, _FUSED_ROWS if fused else chunk_size)
+    rows = min(chunk_size, m_rows, _FUSED_ROWS) if fused else min(chunk_size, m_rows)
     buf = torch.empty(rows, width, dtype=torch.float32)
     q_aug = torch.ones(rows, dim + 1, dtype=torch.float32)
     with torch.no_grad():
