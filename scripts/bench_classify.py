@@ -202,12 +202,9 @@ def main(argv=None) -> int:
     ap.add_argument("--skip-archive", action="store_true")
     ap.add_argument("--json", help="also write the results here")
     args = ap.parse_args(argv)
-    from asas_torch.classify.batch import default_workers
+    from asas_torch.classify.batch import run_settings
 
-    if args.workers is None:
-        args.workers = default_workers()
-    if not args.threads and args.workers > 0:
-        args.threads = 1
+    args.workers, args.threads = run_settings(args.workers, args.threads)
     n_q = args.queries or (100_000 if args.quick else 1_000_000)
     n_img = args.images
     results: dict = {}

@@ -175,3 +175,12 @@ def test_demo_steps_build_classify_and_score(synthetic_cells_dir, tmp_path):
     avg = float(table.split("**average** | ")[1].split("%")[0])
     assert avg > 70.0  # synthetic textures are easy: the demo measures ~99%
     assert len(list((ctx.out / "classified" / "overlays").glob("*.png"))) == 2
+
+
+def test_run_settings_follow_the_workers(monkeypatch):
+    import asas_torch.classify.batch as batch
+
+    monkeypatch.setattr(batch, "default_workers", lambda: 3)
+    assert batch.run_settings(None) == (3, 1)  # workers by default, one torch thread here
+    assert batch.run_settings(0) == (0, 0)  # in-process: torch's own choice
+    assert batch.run_settings(2, 4) == (2, 4)  # explicit values win

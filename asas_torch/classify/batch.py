@@ -40,7 +40,7 @@ import torch
 from .classifier import TerrainClassifier, descriptor_for
 from .library import TerrainLibrary
 
-__all__ = ["classify_archive", "ArchiveSummary", "overlay_name"]
+__all__ = ["classify_archive", "ArchiveSummary", "overlay_name", "default_workers", "run_settings"]
 
 CSV_HEADER = ["image", "row", "col", "label", "confidence"]
 
@@ -87,6 +87,15 @@ def default_workers() -> int:
 
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     return 0 if cores < 2 else min(cores, 4)
+
+
+def run_settings(workers: int | None, threads: int = 0) -> tuple[int, int]:
+    """``(workers, torch threads)`` for a run: ``None`` workers means
+    :func:`default_workers`; ``0`` threads means one when there are workers
+    (this process then only classifies and writes, and more torch threads
+    would spin on the cores the workers need), else torch's choice (0)."""
+    workers = default_workers() if workers is None else int(workers)
+    return workers, (threads or (1 if workers > 0 else 0))
 
 
 def overlay_name(path: Path) -> str:

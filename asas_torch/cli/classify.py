@@ -31,21 +31,18 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from asas_torch.classify.batch import classify_archive, default_workers
+    from asas_torch.classify.batch import classify_archive, run_settings
     from asas_torch.classify.library import TerrainLibrary
 
     cfg = resolve_config(args)
-    workers = default_workers() if args.workers is None else args.workers
+    workers, threads = run_settings(args.workers, args.threads)
     if workers < 0:
         print("asas classify: --workers must be >= 0")
         return 2
-    threads = args.threads or (1 if workers > 0 else 0)
     import torch
 
     before = torch.get_num_threads()
     if threads:
-        # With workers, this process only classifies and writes; more torch
-        # threads would spin on the cores the workers need.
         torch.set_num_threads(threads)
     try:
         lib = TerrainLibrary.load(args.library)
