@@ -33,3 +33,13 @@ def mars_root() -> Path:
     if not (root / "cells").is_dir():
         pytest.skip(f"real Mars data not found at {root}")
     return root
+
+
+@pytest.fixture(scope="session")
+def pds_root() -> Path:
+    """The real PDS rover products (``../shared/data/pds`` beside the
+    project; read-only: copy before writing); skipped when absent."""
+    root = Path(__file__).resolve().parents[2] / "shared" / "data" / "pds"
+    if not root.is_dir():
+        pytest.skip(f"real PDS products not found at {root}")
+    return root
