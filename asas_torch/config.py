@@ -30,6 +30,7 @@ __all__ = [
     "ITRule",
     "TrafficConfig",
     "PipelineConfig",
+    "ReadConfig",
     "Config",
     "from_dict",
     "to_dict",
@@ -194,6 +195,29 @@ class PipelineConfig:
 
 
 @dataclass
+class ReadConfig:
+    """Image and PDS product reading (docs/data.md, "PDS products")."""
+
+    #: How PDS products are mapped to [0, 1]: "auto" (the measured rule per
+    #: product kind: products of more than 8 significant bits, float data and
+    #: radiometrically scaled products (MSL RAD / RAS / ILT, MER FFL / EDN /
+    #: EDR, 16-bit EDRs) get the per-product stretch below, 8-bit ones are
+    #: divided by 255), "stretch" (every product) or "bits" (integers divided
+    #: by 2**bits - 1, bits from SAMPLE_BIT_MASK else SAMPLE_BITS).
+    pds_scaling: Literal["auto", "stretch", "bits"] = "auto"
+    #: Robust stretch: these percentiles of a product's valid pixels map to
+    #: 0 and 1 (measured on the real products against the 8-bit Mars scenes;
+    #: scripts/measure_pds_stretch.py).
+    stretch_percentiles: list[float] = field(default_factory=lambda: [1.0, 99.0])
+    #: The grey levels those two percentiles map to (values beyond are
+    #: clipped to [0, 1]).
+    stretch_range: list[float] = field(default_factory=lambda: [0.0, 1.0])
+    #: Largest image (lines x samples x bands) any reader decodes; larger
+    #: files are refused before decoding (ImageReadError).
+    max_pixels: int = 50_000_000
+
+
+@dataclass
 class Config:
     """The whole configuration."""
 
@@ -202,6 +226,7 @@ class Config:
     classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
     traffic: TrafficConfig = field(default_factory=TrafficConfig)
     pipeline: PipelineConfig = field(default_factory=PipelineConfig)
+    read: ReadConfig = field(default_factory=ReadConfig)
     seed: int = 0
 
 

@@ -60,4 +60,13 @@ pipeline:
   camera_focal_px: 600.0
   camera_tilt_deg: 30.0
   position_tolerance: 0.5
+read:
+  # PDS products -> [0, 1]: auto (measured rule per product kind), stretch, bits
+  pds_scaling: auto
+  # per-product robust stretch: these percentiles map to 0 and 1
+  stretch_percentiles: [1.0, 99.0]
+  # the grey levels those percentiles map to
+  stretch_range: [0.0, 1.0]
+  # largest image (lines x samples x bands) decoded; larger is refused
+  max_pixels: 50000000
 seed: 0

@@ -10,7 +10,13 @@ in the same run.
    archive of 500x500 PNGs vs merely decoding the same images with
    ``read_image``. Target: >= 70% of the decode rate. Peak memory (max RSS of
    a fresh process) for the archive and for a quarter of it, to show it does
-   not grow with the archive.
+   not grow with the archive. The same archive on Dask (``--dask local:2``,
+   a LocalCluster of two single-threaded workers): images/s against the
+   local path (target >= 85%) and identical labels.
+3. Real 1024x1024 16-bit PDS products (copies of the MSL RAD / RAS and MER
+   FFL products in ``../shared/data/pds``) through ``classify_archive`` with
+   the pretrained HOG library, against merely reading them (one process,
+   and as many processes as classify uses). Target: >= 70%.
 
 The archive has 2,000 images in both modes: that is the size the target is
 set for (issue 4), and the fixed start-up of a run (forking the workers,
@@ -113,6 +119,7 @@ def make_archive(root: Path, n_images: int, seed: int = 0, n_unique: int = 20) -
 _CHILD = r"""
 import json, sys, time
 sys.path.insert(0, sys.argv[1])
+opts = json.loads(sys.argv[2])
 
 
 def hwm_mb():
@@ -126,21 +133,51 @@ def hwm_mb():
 
 
 import torch
-if int(sys.argv[7]) > 0:
-    torch.set_num_threads(int(sys.argv[7]))
-from asas_torch.classify.batch import classify_archive
+if opts["threads"] > 0:
+    torch.set_num_threads(opts["threads"])
+from asas_torch.archive import classify_archive
 from asas_torch.classify.library import TerrainLibrary
-lib = TerrainLibrary.load(sys.argv[2])
+lib = TerrainLibrary.load(opts["library"])
+client = None
+t_start = time.perf_counter()
+if opts.get("dask"):
+    from asas_torch.archive.dask_runner import make_client
+    client = make_client(opts["dask"])
+    client.run(lambda: None)  # workers up (make_client warmed them)
+startup = time.perf_counter() - t_start
 t = time.perf_counter()
-s = classify_archive(sys.argv[3], lib, sys.argv[4], resume=False, progress=False, num_workers=int(sys.argv[5]),
-                     overlays=sys.argv[6] == "1")
+s = classify_archive(opts["inputs"], lib, opts["out"], resume=False, progress=False, num_workers=opts["workers"],
+                     overlays=opts["overlays"], client=client)
 dt = time.perf_counter() - t
-print(json.dumps({"images": s.images, "cells": s.cells, "seconds": dt,
-                  "stage_s": s.stage_s, "max_rss_mb": hwm_mb()}))
+if client is not None:
+    client.close()
+    client.cluster.close()
+print(json.dumps({"images": s.run_images, "cells": s.run_cells, "seconds": dt, "startup_s": startup,
+                  "partitions": s.partitions, "stage_s": s.stage_s, "max_rss_mb": hwm_mb()}))
 """
 
 
-def bench_archive(n_images: int, workdir: Path, workers: int = 0, overlays: bool = True, threads: int = 0) -> dict:
+def run_child(library: Path, inputs: str, out: Path, workers: int, overlays: bool, threads: int,
+              dask: str | None = None) -> dict:
+    """``classify_archive`` in a fresh process (its own peak memory)."""
+    opts = {"library": str(library), "inputs": inputs, "out": str(out), "workers": workers, "overlays": overlays,
+            "threads": threads, "dask": dask}
+    r = subprocess.run([sys.executable, "-c", _CHILD, str(ROOT), json.dumps(opts)], capture_output=True, text=True)
+    if r.returncode != 0:
+        raise RuntimeError(f"benchmark child failed:\n{r.stderr[-3000:]}")
+    return json.loads(r.stdout.strip().splitlines()[-1])
+
+
+def _sorted_labels(out: Path):
+    from asas_torch.archive.writers import read_cells
+
+    t = read_cells(out, ["image", "row", "col", "label"]).to_pandas()
+    t["name"] = t["image"].map(lambda p: Path(p).name)
+    return t.sort_values(["name", "row", "col"])[["name", "row", "col", "label"]].reset_index(drop=True)
+
+
+def bench_archive(n_images: int, workdir: Path, workers: int = 0, overlays: bool = True, threads: int = 0,
+                  dask: str | None = None) -> dict:
     from asas_torch.classify.build import library_from_cells
     from asas_torch.data.cells import load_cell_folder
     from asas_torch.data.readers import read_image
@@ -155,7 +192,7 @@ def bench_archive(n_images: int, workdir: Path, workers: int = 0, overlays: bool
     for p in paths[: max(1, n_images // 4)]:
         shutil.copyfile(p, quarter / p.name)
 
-    # Decode-only peer: the same reader, same files, same process kind.
+    # Decode-only peer: the same reader, same files, one process.
     for p in paths[:20]:
         read_image(p)
     t = time.perf_counter()
@@ -163,15 +200,10 @@ def bench_archive(n_images: int, workdir: Path, workers: int = 0, overlays: bool
         read_image(p)
     decode_s = time.perf_counter() - t
 
-    def child(folder: Path, out: Path) -> dict:
-        r = subprocess.run([sys.executable, "-c", _CHILD, str(ROOT), str(lib_path), str(folder), str(out),
-                            str(workers), "1" if overlays else "0", str(threads)],
-                           capture_output=True, text=True, check=True)
-        return json.loads(r.stdout.strip().splitlines()[-1])
-
-    small = child(quarter, workdir / "out_quarter")
-    full = child(workdir / "archive" / "images", workdir / "out_full")
-    return {
+    images = str(workdir / "archive" / "images")
+    small = run_child(lib_path, str(quarter), workdir / "out_quarter", workers, overlays, threads)
+    full = run_child(lib_path, images, workdir / "out_full", workers, overlays, threads)
+    res = {
         "n_images": n_images,
         "workers": workers,
         "torch_threads": threads or "default",
@@ -184,7 +216,69 @@ def bench_archive(n_images: int, workdir: Path, workers: int = 0, overlays: bool
         "max_rss_mb_quarter": small["max_rss_mb"],
         "quarter_images": small["images"],
         "stage_s_full": full["stage_s"],
+        "partitions_full": full["partitions"],
     }
+    if dask:
+        d = run_child(lib_path, images, workdir / "out_dask", workers, overlays, 0, dask=dask)
+        same = _sorted_labels(workdir / "out_full").equals(_sorted_labels(workdir / "out_dask"))
+        res["dask"] = {
+            "spec": dask,
+            "images_per_s": d["images"] / d["seconds"],
+            "images_per_s_with_startup": d["images"] / (d["seconds"] + d["startup_s"]),
+            "startup_s": d["startup_s"],
+            "partitions": d["partitions"],
+            "ratio_to_local": (d["images"] / d["seconds"]) / res["classify_images_per_s"],
+            "ratio_to_local_with_startup": (d["images"] / (d["seconds"] + d["startup_s"])) / res["classify_images_per_s"],
+            "identical_labels": bool(same),
+            "client_max_rss_mb": d["max_rss_mb"],
+        }
+    return res
+
+
+#: The real 16-bit products of ../shared/data/pds used for the PDS rate.
+PDS_PRODUCTS = ("NRB_701384494RAD_F0933408NCAM00200M1.IMG", "RLB_701384675RAS_F0933408RHAZ00337M1.IMG",
+                "1n579700548ffld2fcp1981l0m1.img")
+
+
+def bench_pds(n_products: int, workdir: Path, pds_root: Path, workers: int, threads: int) -> dict:
+    """Real 1024x1024 16-bit products (copies of three) through ``classify_archive``
+    with the pretrained HOG library, against reading them with ``read_image``:
+    in one process, and in ``workers`` processes (the machine's read rate)."""
+    from concurrent.futures import ProcessPoolExecutor
+
+    from asas_torch.data.readers import read_image
+
+    src = [pds_root / n for n in PDS_PRODUCTS if (pds_root / n).is_file()]
+    if not src:
+        return {"skipped": f"no PDS products in {pds_root}"}
+    folder = workdir / "pds"
+    folder.mkdir()
+    paths = []
+    for i in range(n_products):
+        p = src[i % len(src)]
+        dst = folder / f"c{i:05d}_{p.name}"
+        shutil.copyfile(p, dst)
+        paths.append(dst)
+    for p in paths[:6]:
+        read_image(p)
+    t = time.perf_counter()
+    for p in paths:
+        read_image(p)
+    read_1 = n_products / (time.perf_counter() - t)
+    n_par = max(1, workers)
+    with ProcessPoolExecutor(n_par) as pool:
+        list(pool.map(read_image, paths[: 2 * n_par]))
+        t = time.perf_counter()
+        for _ in pool.map(read_image, paths, chunksize=8):
+            pass
+        read_n = n_products / (time.perf_counter() - t)
+    lib = ROOT / "checkpoints" / "hog.pt"
+    r = run_child(lib, str(folder), workdir / "out_pds", workers, True, threads)
+    rate = r["images"] / r["seconds"]
+    return {"n_products": n_products, "shape": list(read_image(paths[0]).shape), "read_per_s_1proc": read_1,
+            f"read_per_s_{n_par}proc": read_n, "classify_per_s": rate, "ratio_to_read_1proc": rate / read_1,
+            "ratio_to_read_parallel": rate / read_n, "workers": workers, "cells": r["cells"],
+            "max_rss_mb": r["max_rss_mb"], "stage_s": r["stage_s"]}
 
 
 def main(argv=None) -> int:
@@ -200,9 +294,14 @@ def main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=0,
                     help="torch threads in the classify process (default: as `asas classify`, 1 with workers)")
     ap.add_argument("--skip-archive", action="store_true")
+    ap.add_argument("--dask", default="local:2", help="also run the archive on this Dask spec (default local:2; "
+                                                       "'none' to skip)")
+    ap.add_argument("--pds", type=int, default=None,
+                    help="real 16-bit PDS products to classify (copies; default 300, quick 120; 0 to skip)")
+    ap.add_argument("--pds-root", default=str(ROOT.parent / "shared" / "data" / "pds"))
     ap.add_argument("--json", help="also write the results here")
     args = ap.parse_args(argv)
-    from asas_torch.classify.batch import run_settings
+    from asas_torch.archive import run_settings
 
     args.workers, args.threads = run_settings(args.workers, args.threads)
     n_q = args.queries or (100_000 if args.quick else 1_000_000)
@@ -221,7 +320,8 @@ def main(argv=None) -> int:
                   f"(target >= 1.0x); same predictions {100 * r['agree_faiss']:.3f}%")
     if not args.skip_archive:
         with tempfile.TemporaryDirectory() as tmp:
-            r = bench_archive(n_img, Path(tmp), args.workers, not args.no_overlays, args.threads)
+            r = bench_archive(n_img, Path(tmp), args.workers, not args.no_overlays, args.threads,
+                              None if args.dask == "none" else args.dask)
         results["archive"] = r
         print(f"classify archive of {n_img:,} 500x500 PNGs (workers {args.workers}, overlays {not args.no_overlays}, "
               f"torch threads {args.threads or 'default'}):")
@@ -231,6 +331,26 @@ def main(argv=None) -> int:
         print("  time by stage (s): " + ", ".join(f"{k} {v:.2f}" for k, v in r["stage_s_full"].items()))
         print(f"  peak RSS: {r['max_rss_mb_full']:.0f} MB for {n_img} images, {r['max_rss_mb_quarter']:.0f} MB for "
               f"{r['quarter_images']}")
+        if "dask" in r:
+            d = r["dask"]
+            print(f"  dask {d['spec']:<8}{d['images_per_s']:>8.1f} images/s = {100 * d['ratio_to_local']:.0f}% of the "
+                  f"local path (target >= 85%); {100 * d['ratio_to_local_with_startup']:.0f}% counting the cluster's "
+                  f"{d['startup_s']:.1f}s start; {d['partitions']} partitions; identical labels: {d['identical_labels']}")
+    n_pds = args.pds if args.pds is not None else (120 if args.quick else 300)
+    if n_pds > 0:
+        with tempfile.TemporaryDirectory() as tmp:
+            r = bench_pds(n_pds, Path(tmp), Path(args.pds_root), args.workers, args.threads)
+        results["pds"] = r
+        if "skipped" in r:
+            print(f"PDS products: skipped ({r['skipped']})")
+        else:
+            par = [k for k in r if k.startswith("read_per_s_") and k != "read_per_s_1proc"][0]
+            print(f"classify {n_pds} real 16-bit PDS products {r['shape'][0]}x{r['shape'][1]} (workers {r['workers']}):")
+            print(f"  read only    {r['read_per_s_1proc']:>8.1f} products/s in one process, {r[par]:.1f} in "
+                  f"{par.rsplit('_', 1)[1]}")
+            print(f"  classify     {r['classify_per_s']:>8.1f} products/s = {100 * r['ratio_to_read_1proc']:.0f}% of "
+                  f"one process's read rate, {100 * r['ratio_to_read_parallel']:.0f}% of the parallel read rate "
+                  f"(target >= 70%)")
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=2))
     return 0

@@ -1,7 +1,7 @@
 """`asas library build`, `asas eval` and `asas classify` end to end on small
-synthetic data; the real-Mars smoke test skips when the data is absent."""
+synthetic data (the archive runner itself: tests/test_archive_runner.py); the
+real-Mars smoke test skips when the data is absent."""
 
-import csv
 import json
 
 import pytest
@@ -98,50 +98,6 @@ def test_eval_class_absent_from_test_is_null(synthetic_cells_dir, tmp_path):
         assert sum(map(sum, r["confusion"])) == 80
 
 
-def test_classify_skips_corrupt_file_and_resumes(hog_library, archive, tmp_path, capsys):
-    out = tmp_path / "cls"
-    with pytest.warns(UserWarning, match="corrupt.png"):
-        assert main(["classify", str(archive), "--library", str(hog_library), "--out", str(out)]) == 0
-    summary = json.loads((out / "summary.json").read_text())
-    assert summary["images"] == 3 and summary["cells"] == 3 * 18  # 300x300: 180 rows kept -> 3x6 cells
-    assert [s["path"].endswith("corrupt.png") for s in summary["skipped"]] == [True]
-    with open(out / "skipped.csv") as f:
-        assert "corrupt.png" in f.read()
-    with open(out / "cells.csv", newline="") as f:
-        rows = list(csv.DictReader(f))
-    assert len(rows) == 54 and {r["label"] for r in rows} <= {"sand", "bedrock", "gravel"}
-    assert all(0.0 < float(r["confidence"]) <= 1.0 for r in rows)
-    assert len(list((out / "overlays").glob("*.png"))) == 3
-    assert abs(sum(summary["class_share"].values()) - 1.0) < 1e-6
-    # Resume: nothing done twice; an interrupted image's rows are dropped and redone.
-    done = (out / "done.txt").read_text().splitlines()
-    (out / "done.txt").write_text("\n".join(done[:2]) + "\n")
-    with pytest.warns(UserWarning):
-        assert main(["classify", str(archive), "--library", str(hog_library), "--out", str(out)]) == 0
-    again = json.loads((out / "summary.json").read_text())
-    assert again["images"] == 1 and again["already_done"] == 2
-    with open(out / "cells.csv", newline="") as f:
-        rows2 = list(csv.DictReader(f))
-    assert len(rows2) == 54
-    assert sorted(map(tuple, (r.values() for r in rows2))) == sorted(map(tuple, (r.values() for r in rows)))
-
-
-def test_classify_with_workers_matches_in_process(hog_library, archive, tmp_path):
-    from asas_torch.classify.batch import classify_archive
-    from asas_torch.classify.library import TerrainLibrary
-
-    lib = TerrainLibrary.load(hog_library)
-    with pytest.warns(UserWarning, match="corrupt.png"):
-        a = classify_archive(archive, lib, tmp_path / "a", progress=False)
-    with pytest.warns(UserWarning, match="corrupt.png"):
-        b = classify_archive(archive, lib, tmp_path / "b", num_workers=2, batch_cells=20, progress=False)
-    assert (a.images, a.cells, len(a.skipped)) == (b.images, b.cells, len(b.skipped)) == (3, 54, 1)
-    rows = [sorted((tmp_path / d / "cells.csv").read_text().splitlines()) for d in ("a", "b")]
-    assert rows[0] == rows[1]
-    assert sorted(p.name for p in (tmp_path / "b" / "overlays").glob("*.png")) == sorted(
-        p.name for p in (tmp_path / "a" / "overlays").glob("*.png"))
-
-
 def test_classify_refuses_missing_library(archive, tmp_path, capsys):
     assert main(["classify", str(archive), "--library", str(tmp_path / "nope.pt"), "--out", str(tmp_path)]) == 2
     assert "library file not found" in capsys.readouterr().err
@@ -175,12 +131,3 @@ def test_demo_steps_build_classify_and_score(synthetic_cells_dir, tmp_path):
     avg = float(table.split("**average** | ")[1].split("%")[0])
     assert avg > 70.0  # synthetic textures are easy: the demo measures ~99%
     assert len(list((ctx.out / "classified" / "overlays").glob("*.png"))) == 2
-
-
-def test_run_settings_follow_the_workers(monkeypatch):
-    import asas_torch.classify.batch as batch
-
-    monkeypatch.setattr(batch, "default_workers", lambda: 3)
-    assert batch.run_settings(None) == (3, 1)  # workers by default, one torch thread here
-    assert batch.run_settings(0) == (0, 0)  # in-process: torch's own choice
-    assert batch.run_settings(2, 4) == (2, 4)  # explicit values win

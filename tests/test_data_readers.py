@@ -7,7 +7,10 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from asas_torch.data.readers import IMAGE_SUFFIXES, ImageReadError, read_image, to_grayscale_float
+from asas_torch.config import ReadConfig
+from asas_torch.data.readers import IMAGE_SUFFIXES, ImageReadError, read_image, read_product, to_grayscale_float
+
+BITS = ReadConfig(pds_scaling="bits")
 
 
 def write_pds3(path: Path, data: np.ndarray, bit_mask: int | None = None, detached: bool = False) -> Path:
@@ -119,6 +122,12 @@ class TestPIL:
         Image.fromarray(f * 4).save(tmp_path / "f4.tiff")  # outside [0, 1]: scaled by its maximum
         np.testing.assert_allclose(read_image(tmp_path / "f4.tiff"), f, rtol=1e-6)
 
+    def test_pil_pixel_cap(self, tmp_path):
+        Image.fromarray(np.zeros((10, 12), np.uint8)).save(tmp_path / "cap.png")
+        with pytest.raises(ImageReadError, match=r"cap\.png: image too large: 12x10x1 = 120 pixels > read.max_pixels 119"):
+            read_image(tmp_path / "cap.png", ReadConfig(max_pixels=119))
+        assert read_image(tmp_path / "cap.png", ReadConfig(max_pixels=120)).shape == (10, 12)
+
     def test_jpeg(self, tmp_path):
         a = np.tile(np.linspace(20, 230, 32), (32, 1)).astype(np.uint8)
         Image.fromarray(a).save(tmp_path / "j.jpg", quality=95)
@@ -134,15 +143,39 @@ class TestPDS:
         assert out.dtype == np.float32 and out.shape == (60, 80)
         np.testing.assert_array_equal(out, a / np.float32(255))
 
-    def test_pds3_12bit_in_16bit_words(self, tmp_path):
+    def test_pds3_12bit_in_16bit_words_bits_rule(self, tmp_path):
         a = (np.arange(30 * 20) * 6 % 4096).astype(np.uint16).reshape(30, 20)
-        out = read_image(write_pds3(tmp_path / "f12.IMG", a, bit_mask=0xFFF))
+        out = read_image(write_pds3(tmp_path / "f12.IMG", a, bit_mask=0xFFF), BITS)
         np.testing.assert_allclose(out, a / 4095.0, rtol=1e-6)
         assert out.max() == pytest.approx(a.max() / 4095.0)
 
-    def test_pds3_16bit_full_range(self, tmp_path):
+    def test_pds3_16bit_full_range_bits_rule(self, tmp_path):
         a = (np.arange(12) * 5000).astype(np.uint16).reshape(3, 4)
-        np.testing.assert_allclose(read_image(write_pds3(tmp_path / "f16.IMG", a)), a / 65535.0, rtol=1e-6)
+        np.testing.assert_allclose(read_image(write_pds3(tmp_path / "f16.IMG", a), BITS), a / 65535.0, rtol=1e-6)
+
+    def test_pds3_16bit_auto_is_percentile_stretch(self, tmp_path):
+        # 0..9999 DN: the 1st / 99th percentiles (99.99 / 9899.01) map to 0 / 1
+        a = np.arange(10000, dtype=np.uint16).reshape(100, 100)
+        out = read_image(write_pds3(tmp_path / "s16.IMG", a))
+        lo, hi = np.percentile(a, [1, 99])
+        np.testing.assert_allclose(out, np.clip((a - lo) / (hi - lo), 0, 1), atol=1e-6)
+        assert out[0, 0] == 0.0 and out[-1, -1] == 1.0 and out[50, 0] == pytest.approx((5000 - lo) / (hi - lo))
+
+    def test_pds3_8bit_auto_is_bits(self, tmp_path):
+        a = np.full((10, 10), 100, np.uint8)
+        np.testing.assert_array_equal(read_image(write_pds3(tmp_path / "e8.IMG", a)), a / np.float32(255))
+
+    def test_pds3_pixel_cap(self, tmp_path):
+        img = write_pds3(tmp_path / "cap.IMG", np.zeros((60, 80), np.uint8))
+        with pytest.raises(ImageReadError, match=r"cap\.IMG: image too large: 60x80x1 = 4800 pixels"):
+            read_image(img, ReadConfig(max_pixels=4799))
+        assert read_image(img, ReadConfig(max_pixels=4800)).shape == (60, 80)
+
+    def test_read_product_meta_of_minimal_label(self, tmp_path):
+        image, meta = read_product(write_pds3(tmp_path / "m.IMG", np.zeros((6, 8), np.uint8)))
+        assert image.shape == (6, 8)
+        assert (meta.lines, meta.samples, meta.bands, meta.sample_bits) == (6, 8, 1, 8)
+        assert meta.product_id is None and meta.sol is None
 
     def test_pds3_detached_label(self, tmp_path):
         a = np.arange(100, dtype=np.uint8).reshape(10, 10)
@@ -162,6 +195,14 @@ class TestPDS:
         label = write_pds4(tmp_path / "p4.xml", a)
         np.testing.assert_array_equal(read_image(label), a / np.float32(255))
         np.testing.assert_array_equal(read_image(label.with_suffix(".img")), a / np.float32(255))
+
+    def test_pds4_label_meta(self, tmp_path):
+        from asas_torch.data.pds import read_label
+
+        label = write_pds4(tmp_path / "p4b.xml", np.zeros((12, 10), np.uint8))
+        meta = read_label(label)
+        assert (meta.product_id, meta.lines, meta.samples, meta.bands, meta.sample_bits) == ("p4b", 12, 10, 1, 8)
+        assert meta.data_path.endswith("p4b.img") and read_label(label.with_suffix(".img")) == meta
 
     def test_corrupt_pds(self, tmp_path):
         p = tmp_path / "junk.IMG"

@@ -27,11 +27,10 @@ def build_library(ctx) -> None:
 
 def classify_archive(ctx) -> None:
     """Classify the synthetic archive against the demo library; write
-    ``ctx.out/classified`` (cells.csv, overlays, summary.json) and, from the
+    ``ctx.out/classified`` (Parquet parts, overlays, summary.json) and, from the
     archive's known masks, ``ctx.out/classified/accuracy.md``."""
-    import csv
-
-    from asas_torch.classify.batch import classify_archive as _classify
+    from asas_torch.archive import classify_archive as _classify
+    from asas_torch.archive.writers import read_cells
     from asas_torch.classify.metrics import confusion_matrix, summarize
     from asas_torch.data.scenes import read_mask
 
@@ -45,23 +44,23 @@ def classify_archive(ctx) -> None:
     size = int(lib.preprocess_config["cell_size"]) if lib.preprocess_config else 50
     truth, pred = [], []
     cache: dict[str, np.ndarray] = {}
-    with open(out / "cells.csv", newline="") as f:
-        for row in csv.DictReader(f):
-            if row["label"] not in lib.classes or row["image"] not in masks:
-                continue
-            m = cache.get(row["image"])
-            if m is None:
-                m = cache[row["image"]] = np.asarray(read_mask(masks[row["image"]]))
-            r, c = int(row["row"]), int(row["col"])
-            block = m[r : r + size, c : c + size].reshape(-1)
-            block = block[block < len(lib.classes)]
-            if block.size == 0:
-                continue
-            counts = np.bincount(block, minlength=len(lib.classes))
-            if counts.max() < 0.9 * block.size:
-                continue
-            truth.append(int(counts.argmax()))
-            pred.append(lib.classes.index(row["label"]))
+    for row in read_cells(out, ["path", "row", "col", "label"]).to_pylist():
+        path = row["path"]
+        if row["label"] not in lib.classes or path not in masks:
+            continue
+        m = cache.get(path)
+        if m is None:
+            m = cache[path] = np.asarray(read_mask(masks[path]))
+        r, c = int(row["row"]), int(row["col"])
+        block = m[r : r + size, c : c + size].reshape(-1)
+        block = block[block < len(lib.classes)]
+        if block.size == 0:
+            continue
+        counts = np.bincount(block, minlength=len(lib.classes))
+        if counts.max() < 0.9 * block.size:
+            continue
+        truth.append(int(counts.argmax()))
+        pred.append(lib.classes.index(row["label"]))
     summary = summarize(confusion_matrix(truth, pred, len(lib.classes)), lib.classes)
     lines = ["| class | accuracy | cells |", "|---|---|---|"]
     for c in lib.classes:
@@ -75,6 +74,6 @@ def classify_archive(ctx) -> None:
     )
     ctx.results["classified_dir"] = out
     d = s.as_dict()
-    print(f"  classified {d['images']} images, {d['cells']} cells ({d['cells_per_s']:,.0f} cells/s); "
+    print(f"  classified {d['images']} images, {d['cells']} cells ({d['run']['cells_per_s']:,.0f} cells/s); "
           f"average per-class accuracy {'-' if avg is None else f'{100 * avg:.1f}%'} -> {out} "
           f"({time.perf_counter() - t0:.1f}s)")

@@ -21,6 +21,7 @@ COMMAND_MODULES = [
     "asas_torch.cli.traffic",
     "asas_torch.cli.library",
     "asas_torch.cli.evaluate",
+    "asas_torch.cli.index",
     "asas_torch.cli.classify",
     "asas_torch.cli.drive",
 ]

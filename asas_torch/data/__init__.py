@@ -2,7 +2,6 @@
 labelled-cell folders, scenes with label masks, a streaming archive loader,
 and the synthetic Mars-like generator (the embedded default data)."""
 
-from asas_torch.data.archive import ArchiveBatch, ArchiveError, ArchiveImage, ArchiveLoader, find_images
 from asas_torch.data.cells import (
     CellFolderError,
     LabelledCells,
@@ -10,6 +9,7 @@ from asas_torch.data.cells import (
     normalize_cells_by_group,
     reference_mean_of,
 )
+from asas_torch.data.discover import ArchiveError, find_images
 from asas_torch.data.preprocess import (
     Cells,
     crop_far_field,
@@ -28,10 +28,7 @@ from asas_torch.data.synthetic import (
 )
 
 __all__ = [
-    "ArchiveBatch",
     "ArchiveError",
-    "ArchiveImage",
-    "ArchiveLoader",
     "find_images",
     "CellFolderError",
     "LabelledCells",

@@ -6,11 +6,15 @@ Every reader returns one ``float32`` grayscale array ``(H, W)`` in ``[0, 1]``:
   0.114 B`` (what PIL's ``convert("L")`` does, and how the Mars cells in
   ``../shared/data/mars`` were made); an alpha channel is dropped;
 - integer data is divided by the largest value of its bit depth: 8-bit by
-  255, 16-bit by 65535, and a PDS product by ``2**bits - 1`` where ``bits``
-  is the bit length of the label's ``SAMPLE_BIT_MASK`` when it has one (12-bit
-  samples stored in 16-bit words then span ``[0, 1]``), else its
-  ``SAMPLE_BITS``; signed integers are clipped at 0 and divided by their positive
-  maximum;
+  255, 16-bit by 65535; signed integers are clipped at 0 and divided by their
+  positive maximum;
+- NASA PDS products are read by :mod:`asas_torch.data.pds`, which maps them
+  by the measured rule per product kind (``ReadConfig.pds_scaling``: 16-bit
+  and 12-bit products get a per-product percentile stretch, 8-bit ones are
+  divided by 255) and keeps their label metadata (:func:`read_product`);
+- every reader refuses an image of more than ``ReadConfig.max_pixels``
+  pixels before decoding it (PIL: from the header's size; PDS: from the
+  label's LINES x LINE_SAMPLES x BANDS);
 - floating-point data already inside ``[0, 1]`` is kept as is; non-negative
   float data with a maximum above 1 is divided by its maximum (a pure scale,
   which the later intensity normalisation undoes anyway); float data with
@@ -30,10 +34,14 @@ Example:
 
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from asas_torch.config import ReadConfig
+    from asas_torch.data.pds import ProductMeta
 
 __all__ = [
     "ImageReadError",
@@ -41,6 +49,7 @@ __all__ = [
     "PIL_SUFFIXES",
     "PDS_SUFFIXES",
     "read_image",
+    "read_product",
     "to_grayscale_float",
 ]
 
@@ -131,11 +140,23 @@ def to_grayscale_float(array: np.ndarray, bits: int | None = None, channels_firs
     return np.clip(data, 0.0, 1.0).astype(np.float32)
 
 
-def _read_pil(path: Path) -> np.ndarray:
+def _too_large(path: Path, width: int, height: int, bands: int, max_pixels: int) -> ImageReadError:
+    return ImageReadError(
+        path,
+        f"image too large: {width}x{height}x{bands} = {width * height * bands} pixels "
+        f"> read.max_pixels {max_pixels}",
+    )
+
+
+def _read_pil(path: Path, max_pixels: int) -> np.ndarray:
     from PIL import Image
 
     try:
         with Image.open(path) as im:
+            # Refuse before decoding: the header gives the size.
+            width, height = im.size
+            if width * height > max_pixels:
+                raise _too_large(path, width, height, 1, max_pixels)
             im.load()
             mode = im.mode
             if mode in ("L", "1", "I;16", "I;16B", "I;16L", "I;16N", "F"):
@@ -153,21 +174,32 @@ def _read_pil(path: Path) -> np.ndarray:
                 arr = np.array(im.convert("L"))
             else:
                 arr = np.array(im)
+    except ImageReadError:
+        raise
     except Image.DecompressionBombError as exc:
         raise ImageReadError(path, f"image too large for PIL's safety limit ({exc})") from None
     except Exception as exc:  # PIL raises many kinds (OSError, SyntaxError, ValueError, ...)
         if path.suffix.lower() in (".tif", ".tiff"):
-            return _read_tifffile(path, exc)
+            return _read_tifffile(path, exc, max_pixels)
         raise ImageReadError(path, f"cannot decode image ({type(exc).__name__}: {exc})") from None
     return to_grayscale_float(arr)
 
 
-def _read_tifffile(path: Path, pil_error: Exception) -> np.ndarray:
+def _read_tifffile(path: Path, pil_error: Exception, max_pixels: int) -> np.ndarray:
     # PIL cannot open some TIFFs (multi-channel 16-bit, odd compressions).
     try:
         import tifffile
     except ImportError:
         raise ImageReadError(path, f"cannot decode TIFF ({type(pil_error).__name__}: {pil_error})") from None
+    try:
+        with tifffile.TiffFile(path) as tif:
+            shape = tif.series[0].shape if tif.series else ()
+    except Exception as exc:  # tifffile raises many kinds; report them all the same way
+        raise ImageReadError(path, f"cannot decode TIFF ({type(exc).__name__}: {exc})") from None
+    if int(np.prod(shape, dtype=np.int64)) > max_pixels:
+        raise ImageReadError(
+            path, f"image too large: shape {tuple(shape)} = {int(np.prod(shape))} samples > read.max_pixels {max_pixels}"
+        )
     try:
         arr = tifffile.imread(path)
     except Exception as exc:  # tifffile raises many kinds; report them all the same way
@@ -198,94 +230,91 @@ def _pds_image(data, path: Path) -> tuple[np.ndarray, str]:
     raise ImageReadError(path, f"no image array in the PDS product (objects: {', '.join(keys) or 'none'}){detail}")
 
 
-def _bits_value(value) -> int | None:
-    if isinstance(value, (int, np.integer)) and not isinstance(value, bool) and value > 0:
-        return int(value)
-    if isinstance(value, str):  # e.g. "2#0000111111111111#" if the parser left it as text
-        text = value.strip().strip("#")
-        try:
-            if "#" in text:
-                base, digits = text.split("#", 1)
-                return int(digits.strip("#"), int(base))
-            return int(text)
-        except ValueError:
-            return None
-    return None
+def _read_pds(path: Path, config: ReadConfig | None = None) -> np.ndarray:
+    from asas_torch.data.pds import read_pds
+
+    return read_pds(path, config)[0]
 
 
-def _pds_label_value(data, key: str, name: str):
-    meta = getattr(data, "metadata", None)
-    if meta is None:
-        return None
-    for getter in (lambda: meta[key][name], lambda: meta.metaget(name)):
-        try:
-            value = getter()
-        except Exception:  # the label layout differs between PDS3 and PDS4
-            continue
-        if value is not None:
-            return value
-    return None
+def _check_path(path: Path) -> str:
+    if not path.exists():
+        raise ImageReadError(path, "file not found")
+    if not path.is_file():
+        raise ImageReadError(path, "not a file")
+    suffix = path.suffix.lower()
+    if suffix not in IMAGE_SUFFIXES:
+        raise ImageReadError(path, f"unknown image type {path.suffix!r}; allowed: {', '.join(IMAGE_SUFFIXES)}")
+    return suffix
 
 
-def _pds_sample_bits(data, key: str) -> int | None:
-    """Significant bits per sample: from ``SAMPLE_BIT_MASK`` (e.g. 12 valid
-    bits of a 16-bit word) when the label has one, else ``SAMPLE_BITS``."""
-    mask = _bits_value(_pds_label_value(data, key, "SAMPLE_BIT_MASK"))
-    if mask:
-        return int(mask).bit_length()
-    return _bits_value(_pds_label_value(data, key, "SAMPLE_BITS"))
+def _check_decoded(path: Path, image: np.ndarray) -> np.ndarray:
+    if image.ndim != 2 or image.size == 0:
+        raise ImageReadError(path, f"decoded to shape {image.shape}, expected a non-empty 2-D image")
+    return image
 
 
-def _read_pds(path: Path) -> np.ndarray:
-    try:
-        import pdr
-    except ImportError:
-        raise ImageReadError(path, "reading PDS products needs the 'pdr' package (pip install pdr)") from None
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            data = pdr.read(str(path))
-    except Exception as exc:  # pdr raises assorted errors on malformed labels
-        raise ImageReadError(path, f"cannot read PDS product ({type(exc).__name__}: {exc})") from None
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        array, key = _pds_image(data, path)
-    bits = _pds_sample_bits(data, key)
-    # pdr gives multi-band images as (bands, H, W).
-    try:
-        return to_grayscale_float(array, bits=bits, channels_first=True)
-    except ValueError as exc:
-        raise ImageReadError(path, f"PDS object {key!r}: {exc}") from None
-
-
-def read_image(path: str | Path) -> np.ndarray:
+def read_image(path: str | Path, config: ReadConfig | None = None) -> np.ndarray:
     """Read one image file as float32 grayscale ``(H, W)`` in ``[0, 1]``.
 
     Args:
         path: a PNG, JPEG or TIFF file, a PDS3 ``.IMG`` (attached label or a
             detached ``.LBL`` beside it), a PDS3 ``.LBL`` or a PDS4 ``.xml``
             label.
+        config: reading options (:class:`~asas_torch.config.ReadConfig`:
+            the pixel cap, the PDS mapping); None for the defaults.
 
     Returns:
         ``(H, W)`` float32 array in ``[0, 1]`` (see the module docstring for
         the conversion rules).
 
     Raises:
-        ImageReadError: the file is missing, has an unknown suffix, or cannot
-            be decoded; the message names the file and the cause.
+        ImageReadError: the file is missing, has an unknown suffix, has more
+            than ``config.max_pixels`` pixels, or cannot be decoded; the
+            message names the file and the cause.
     """
+    return read_product(path, config)[0]
+
+
+def read_product(path: str | Path, config: ReadConfig | None = None) -> tuple[np.ndarray, ProductMeta]:
+    """Read one image file and its metadata.
+
+    Returns:
+        ``(image, meta)``: the image as :func:`read_image` gives it and a
+        :class:`~asas_torch.data.pds.ProductMeta`: for a PDS product, what
+        its label says; for any other file, ``product_id`` = the file stem
+        and ``lines`` / ``samples`` / ``bands`` of the decoded image (bands
+        of the file before the grey conversion when PIL knows them), the
+        rest None.
+
+    Raises:
+        ImageReadError: as :func:`read_image`.
+    """
+    from asas_torch.config import ReadConfig
+    from asas_torch.data.pds import ProductMeta, read_pds
+
+    config = config or ReadConfig()
     path = Path(path)
-    if not path.exists():
-        raise ImageReadError(path, "file not found")
-    if not path.is_file():
-        raise ImageReadError(path, "not a file")
-    suffix = path.suffix.lower()
-    if suffix in PIL_SUFFIXES:
-        image = _read_pil(path)
-    elif suffix in PDS_SUFFIXES:
-        image = _read_pds(path)
-    else:
-        raise ImageReadError(path, f"unknown image type {path.suffix!r}; allowed: {', '.join(IMAGE_SUFFIXES)}")
-    if image.ndim != 2 or image.size == 0:
-        raise ImageReadError(path, f"decoded to shape {image.shape}, expected a non-empty 2-D image")
-    return image
+    suffix = _check_path(path)
+    if suffix in PDS_SUFFIXES:
+        image, meta = read_pds(path, config)
+        return _check_decoded(path, image), meta
+    image = _check_decoded(path, _read_pil(path, config.max_pixels))
+    meta = ProductMeta(
+        product_id=path.stem,
+        lines=int(image.shape[0]),
+        samples=int(image.shape[1]),
+        bands=_pil_bands(path),
+        label_path=None,
+        data_path=str(path.resolve()),
+    )
+    return image, meta
+
+
+def _pil_bands(path: Path) -> int | None:
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            return len(im.getbands())
+    except Exception:  # only informative; tifffile-only TIFFs land here
+        return None

@@ -1,0 +1,53 @@
+"""Archive overlays: the table-lookup overlay of pooled cells, the pooling,
+and overlay names (readable, unique per resolved path)."""
+
+import numpy as np
+import pytest
+
+
+def test_overlay_names_are_unique_and_safe():
+    from asas_torch.archive.overlays import overlay_name
+
+    keys = ["/v/sol1/a b.png", "/v/sol1/a,b.png", "/v/sol1/a_b.png", "/v/sol1/a\nb.png", "/w/sol1/a b.png"]
+    names = [overlay_name(k) for k in keys]
+    assert len(set(names)) == len(keys)  # differ only in characters a name cannot keep: still unique
+    assert all(n.endswith(".png") and "/" not in n and " " not in n and "," not in n for n in names)
+    assert names[0].startswith("v__sol1__a_b-") and overlay_name(keys[0]) == names[0]  # stable
+
+
+def test_archive_overlay_equals_overlay_cells_on_the_rebuilt_image():
+    """The archive writer's table lookup on pooled cells (archive.overlays)
+    gives what overlay_cells gives on the grey image those cells rebuild."""
+    from asas_torch.archive.overlays import overlay_rgb
+    from asas_torch.viz.overlay import overlay_cells, palette, tint_table
+
+    rng = np.random.default_rng(4)
+    classes = ["sand", "bedrock", "gravel"]
+    sp, cell, row_offset, grid = 5, 10, 40, (3, 4)
+    # Cells at (row, col) of the grid; (2, 3) is missing (a partial cell).
+    rc = [(r, c) for r in range(3) for c in range(4) if (r, c) != (2, 3)]
+    small = rng.integers(0, 256, (len(rc), sp, sp), dtype=np.uint8)
+    origins = np.array([[row_offset + r * cell, c * cell] for r, c in rc])
+    labels = rng.integers(-1, 3, len(rc))
+    got = overlay_rgb(small, origins, labels, row_offset, cell, grid, tint_table(palette(classes)).reshape(-1, 3), 3)
+    grey = np.zeros((grid[0] * sp, grid[1] * sp), dtype=np.uint8)
+    for (r, c), s in zip(rc, small):
+        grey[r * sp : (r + 1) * sp, c * sp : (c + 1) * sp] = s
+    scaled = np.array([[r * sp, c * sp] for r, c in rc])
+    np.testing.assert_array_equal(got, overlay_cells(grey, scaled, labels, sp, classes))
+    assert (got[2 * sp :, 3 * sp :] == 0).all()  # the missing cell stays black
+
+
+@pytest.mark.parametrize("size,factor", [(50, 2), (51, 3), (8, 1)])
+def test_overlay_cells_are_pooled_means(size, factor):
+    import torch
+
+    from asas_torch.archive.overlays import small_cells
+
+    cells = torch.rand(5, 1, size, size, generator=torch.Generator().manual_seed(size)) * 1.4 - 0.2
+    x = torch.nn.functional.avg_pool2d(cells, factor) if factor > 1 else cells
+    ref = (x[:, 0].clamp(0, 1) * 255).round().to(torch.uint8).numpy()
+    got = small_cells(cells, factor)
+    assert got.shape == (5, size // factor, size // factor) and got.dtype == np.uint8
+    assert np.abs(got.astype(int) - ref).max() <= 1  # float rounding at .5 only
+    assert (got == ref).mean() > 0.99
