@@ -15,11 +15,14 @@ def test_overlay_names_are_unique_and_safe():
     assert names[0].startswith("v__sol1__a_b-") and overlay_name(keys[0]) == names[0]  # stable
 
 
-def test_archive_overlay_equals_overlay_cells_on_the_rebuilt_image():
-    """The archive writer's table lookup on pooled cells (archive.overlays)
-    gives what overlay_cells gives on the grey image those cells rebuild."""
-    from asas_torch.archive.overlays import overlay_rgb
-    from asas_torch.viz.overlay import overlay_cells, palette, tint_table
+def test_archive_overlay_equals_overlay_cells_on_the_rebuilt_image(tmp_path):
+    """The archive's indexed overlay of pooled cells, written as PNG and
+    decoded by Pillow, is what overlay_cells gives on the grey image those
+    cells rebuild, its grey quantised to the palette's levels."""
+    from PIL import Image
+
+    from asas_torch.archive.overlays import overlay_indexed
+    from asas_torch.viz.overlay import indexed_palette, overlay_cells, save_overlay_png
 
     rng = np.random.default_rng(4)
     classes = ["sand", "bedrock", "gravel"]
@@ -27,15 +30,27 @@ def test_archive_overlay_equals_overlay_cells_on_the_rebuilt_image():
     # Cells at (row, col) of the grid; (2, 3) is missing (a partial cell).
     rc = [(r, c) for r in range(3) for c in range(4) if (r, c) != (2, 3)]
     small = rng.integers(0, 256, (len(rc), sp, sp), dtype=np.uint8)
+    small[0, 0, :3] = [0, 128, 255]  # the ends of the grey range
     origins = np.array([[row_offset + r * cell, c * cell] for r, c in rc])
     labels = rng.integers(-1, 3, len(rc))
-    got = overlay_rgb(small, origins, labels, row_offset, cell, grid, tint_table(palette(classes)).reshape(-1, 3), 3)
+    levels, colours = indexed_palette(classes)
+    assert levels == 84
+    index = overlay_indexed(small, origins, labels, row_offset, cell, grid, 3, levels)
+    with Image.open(save_overlay_png(tmp_path / "o.png", index, colours=colours)) as im:
+        assert im.mode == "P"
+        got = np.asarray(im.convert("RGB"))
     grey = np.zeros((grid[0] * sp, grid[1] * sp), dtype=np.uint8)
     for (r, c), s in zip(rc, small):
-        grey[r * sp : (r + 1) * sp, c * sp : (c + 1) * sp] = s
+        q = np.rint(np.rint(s * ((levels - 1) / 255.0)) * (255.0 / (levels - 1)))
+        grey[r * sp : (r + 1) * sp, c * sp : (c + 1) * sp] = q
     scaled = np.array([[r * sp, c * sp] for r, c in rc])
     np.testing.assert_array_equal(got, overlay_cells(grey, scaled, labels, sp, classes))
     assert (got[2 * sp :, 3 * sp :] == 0).all()  # the missing cell stays black
+    # Quantisation moves a grey level by at most half a step (255 / 83 / 2).
+    exact = np.zeros_like(grey)
+    for (r, c), s in zip(rc, small):
+        exact[r * sp : (r + 1) * sp, c * sp : (c + 1) * sp] = s
+    assert np.abs(grey.astype(int) - exact).max() <= 2
 
 
 @pytest.mark.parametrize("size,factor", [(50, 2), (51, 3), (8, 1)])

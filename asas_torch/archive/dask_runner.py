@@ -24,7 +24,9 @@ from __future__ import annotations
 import re
 from typing import Callable
 
-from .engine import ArchiveSettings, Partition, PartitionReport, run_partition
+import dataclasses
+
+from .engine import ArchiveSettings, Partition, PartitionReport, run_partition, tune_malloc
 
 __all__ = ["make_client", "run_on_dask", "parse_dask_spec", "warm_workers"]
 
@@ -52,6 +54,7 @@ def parse_dask_spec(spec: str) -> tuple[str, int | str]:
 def _warm() -> bool:
     # Imports torch and the package and loads the compiled HOG kernels: a
     # fresh worker process pays about 2 s for it on its first task otherwise.
+    tune_malloc()
     import torch
 
     from asas_torch.archive import engine  # noqa: F401
@@ -98,7 +101,9 @@ def run_on_dask(client, partitions: list[Partition], settings: ArchiveSettings,
     here, in completion order, with each partition's report."""
     from distributed import as_completed
 
-    shared = client.scatter(settings, broadcast=True)
+    # Each worker's engine also tunes its allocator (see engine.tune_malloc),
+    # a worker restarted mid-run included.
+    shared = client.scatter(dataclasses.replace(settings, tune_malloc=True), broadcast=True)
     futures = [client.submit(run_partition, p, shared, key=f"asas-partition-{p.part_id}", retries=RETRIES,
                              pure=False) for p in partitions]
     try:

@@ -32,12 +32,12 @@ from asas_torch.classify.classifier import TerrainClassifier, descriptor_for
 from asas_torch.classify.library import TerrainLibrary
 from asas_torch.config import ClassifierConfig, PreprocessConfig
 
-from .overlays import overlay_name, overlay_rgb, small_cells
+from .overlays import overlay_indexed, overlay_name, small_cells
 from .products import ProductDataset, prefetched
 from .writers import cells_table, write_part
 
 __all__ = ["ArchiveSettings", "Partition", "PartitionReport", "Engine", "engine_for", "classify_products",
-           "run_partition"]
+           "run_partition", "tune_malloc"]
 
 #: Overlays waiting for the writer thread at most (bounds memory).
 _MAX_PENDING_OVERLAYS = 32
@@ -60,6 +60,8 @@ class ArchiveSettings:
     output_format: str = "parquet"
     #: torch threads in a worker (0: leave as is).
     torch_threads: int = 0
+    #: Undo Dask's allocator setting in the worker (:func:`tune_malloc`).
+    tune_malloc: bool = False
     #: Identity of the run: engines are cached per process under it.
     token: str = field(default_factory=lambda: uuid.uuid4().hex)
 
@@ -95,8 +97,10 @@ class Engine:
     """Per-process state built once from :class:`ArchiveSettings`."""
 
     def __init__(self, settings: ArchiveSettings):
-        from asas_torch.viz.overlay import palette, tint_table
+        from asas_torch.viz.overlay import indexed_palette
 
+        if settings.tune_malloc:
+            tune_malloc()
         if settings.torch_threads:
             torch.set_num_threads(int(settings.torch_threads))
         self.settings = settings
@@ -105,7 +109,7 @@ class Engine:
         self.classifier = TerrainClassifier.from_config(lib, settings.classifier, method=settings.method).refresh()
         self.n_classes = len(lib.classes)
         self.names = settings.names
-        self.table = tint_table(palette(lib.classes)).reshape(-1, 3)
+        self.levels, self.colours = indexed_palette(lib.classes)
         self.factor = max(1, int(round(1.0 / settings.overlay_scale)))
 
     def describe_classify(self, cells: torch.Tensor, stage_s: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -123,6 +127,31 @@ class Engine:
 
 
 _ENGINES: dict[str, Engine] = {}
+
+
+def tune_malloc() -> bool:
+    """Undo, in this process, what Dask's nanny default
+    ``MALLOC_TRIM_THRESHOLD_=65536`` does to glibc: any fixed trim threshold
+    also freezes the mmap threshold at 128 KiB, so every image-sized buffer
+    becomes a fresh ``mmap`` whose pages fault in one by one. Measured on a
+    1,200-image archive, LocalCluster of 2: 1.74 million page faults and 2.4 s
+    of system time per worker, against 24,000 and 0.3 s, and 25% fewer
+    images/s. Sets a 32 MiB mmap threshold (glibc's own ceiling for its
+    dynamic one) and a 64 MiB trim threshold through ``mallopt``; a no-op
+    (False) where glibc is not the allocator."""
+    import ctypes
+    import ctypes.util
+
+    name = ctypes.util.find_library("c")
+    if not name:
+        return False
+    try:
+        libc = ctypes.CDLL(name)
+        m_trim_threshold, m_mmap_threshold = -1, -3  # glibc malloc.h
+        return bool(libc.mallopt(m_mmap_threshold, 32 << 20)) and bool(libc.mallopt(m_trim_threshold, 64 << 20))
+    except (OSError, AttributeError):
+        return False
+
 
 
 def engine_for(settings: ArchiveSettings) -> Engine:
@@ -177,10 +206,11 @@ def classify_products(items: Sequence, engine: Engine, overlay_dir: str | Path |
             images.append({"key": g.key, "path": g.path, "meta": g.meta, "origins": g.origins, "labels": lab,
                            "confidence": conf[pos: pos + n]})
             if writer is not None and n:
-                job = (small[pos: pos + n], g.origins, lab, g.row_offset, cell_size, g.grid, engine.table,
-                       engine.n_classes)
+                job = (small[pos: pos + n], g.origins, lab, g.row_offset, cell_size, g.grid, engine.n_classes,
+                       engine.levels)
                 target = Path(overlay_dir) / overlay_name(g.key)
-                pending.append(writer.submit(lambda j=job, p=target: save_overlay_png(p, overlay_rgb(*j))))
+                pending.append(writer.submit(
+                    lambda j=job, p=target: save_overlay_png(p, overlay_indexed(*j), colours=engine.colours)))
                 while len(pending) > _MAX_PENDING_OVERLAYS:
                     pending.popleft().result()
             pos += n

@@ -1,5 +1,5 @@
 """Archive overlays: the analysed region of each product rebuilt from
-(downscaled) cells and tinted by class, one table lookup per pixel.
+(downscaled) cells and tinted by class, written as an indexed (palette) PNG.
 
 The overlay of a product is written to ``OUT/overlays/<name>.png`` where
 ``<name>`` is :func:`overlay_name` of the product's key: readable (the last
@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-__all__ = ["overlay_name", "overlay_rgb", "small_cells"]
+__all__ = ["overlay_name", "overlay_indexed", "small_cells"]
 
 
 def overlay_name(key: str | Path) -> str:
@@ -30,22 +30,25 @@ def overlay_name(key: str | Path) -> str:
     return f"{stem}-{digest}.png"
 
 
-def overlay_rgb(small: np.ndarray, origins: np.ndarray, labels: np.ndarray, row_offset: int, cell_size: int,
-                grid: tuple[int, int], table: np.ndarray, n_classes: int) -> np.ndarray:
-    """The analysed region rebuilt from (downscaled) cells and tinted: one
-    lookup per pixel in ``table`` (:func:`~asas_torch.viz.overlay.tint_table`,
-    flattened to ``((C + 2) * 256, 3)``). ``small`` is ``(n, s', s')`` uint8
-    grey cells; the result equals :func:`~asas_torch.viz.overlay.overlay_cells`
-    on the rebuilt grey image."""
+def overlay_indexed(small: np.ndarray, origins: np.ndarray, labels: np.ndarray, row_offset: int, cell_size: int,
+                    grid: tuple[int, int], n_classes: int, levels: int) -> np.ndarray:
+    """The analysed region rebuilt from (downscaled) cells as palette
+    indices (:func:`~asas_torch.viz.overlay.indexed_palette`): class ``k``
+    and grey ``g`` give ``k * levels + round(g * (levels - 1) / 255)``,
+    unknown ``C * levels``, no cell ``C * levels + 1``. ``small`` is
+    ``(n, s', s')`` uint8 grey cells. Decoded with its palette, the overlay
+    equals :func:`~asas_torch.viz.overlay.overlay_cells` on the rebuilt
+    image with its grey quantised to ``levels`` levels."""
     sp = small.shape[1]
     rows, cols = max(grid[0], 1), max(grid[1], 1)
     r = (origins[:, 0] - row_offset) // cell_size
     c = origins[:, 1] // cell_size
-    lab = np.where((labels < 0) | (labels >= n_classes), n_classes, labels)
-    key = np.full((rows, cols, sp, sp), (n_classes + 1) * 256, dtype=np.intp)  # "no cell", grey 0
-    key[r, c] = lab[:, None, None] * 256 + small
-    key = key.transpose(0, 2, 1, 3).reshape(rows * sp, cols * sp)
-    return np.take(table, key, axis=0)
+    quant = np.rint(np.arange(256) * ((levels - 1) / 255.0)).astype(np.uint8)
+    known = (labels >= 0) & (labels < n_classes)
+    base = np.where(known, labels * levels, n_classes * levels).astype(np.uint8)
+    key = np.full((rows, cols, sp, sp), n_classes * levels + 1, dtype=np.uint8)
+    key[r, c] = base[:, None, None] + np.where(known[:, None, None], quant[small], 0).astype(np.uint8)
+    return key.transpose(0, 2, 1, 3).reshape(rows * sp, cols * sp)
 
 
 def small_cells(cells: torch.Tensor, factor: int) -> np.ndarray:

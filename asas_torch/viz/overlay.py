@@ -12,7 +12,8 @@ import numpy as np
 
 from .colors import class_color
 
-__all__ = ["overlay_cells", "encode_png_rgb", "save_overlay_png", "palette", "tint_table"]
+__all__ = ["overlay_cells", "encode_png_rgb", "encode_png_indexed", "save_overlay_png", "palette", "tint_table",
+           "indexed_palette"]
 
 
 def palette(classes: Sequence[str]) -> np.ndarray:
@@ -37,6 +38,29 @@ def tint_table(pal: np.ndarray, alpha: float = 0.45) -> np.ndarray:
     colour = np.concatenate([pal, np.zeros((1, 3))])[:, None, :]
     grey = np.arange(256, dtype=np.float64)[None, :, None]
     return np.clip(np.rint(grey * (1 - weight) + colour * weight), 0, 255).astype(np.uint8)
+
+
+def indexed_palette(classes: Sequence[str], alpha: float = 0.45) -> tuple[int, np.ndarray]:
+    """A 256-colour palette for indexed overlays: ``(levels, (256, 3) uint8)``.
+
+    Entry ``k * levels + q`` is grey level ``round(q * 255 / (levels - 1))``
+    tinted with class ``k``'s colour (:func:`tint_table`); entry
+    ``C * levels`` is "unknown", ``C * levels + 1`` "no cell" (black).
+    ``levels = 254 // C`` grey levels per class (84 for three classes: the
+    tint keeps 55% of the grey range, so a step is under 2 output levels).
+    An indexed PNG is a third of the bytes of an RGB one and encodes three
+    times faster (docs/archive.md)."""
+    n_cls = len(classes)
+    levels = min(256, 254 // max(n_cls, 1))
+    if levels < 2:
+        raise ValueError(f"indexed_palette: {n_cls} classes leave fewer than 2 grey levels each")
+    table = tint_table(palette(classes), alpha)
+    grey = np.rint(np.arange(levels) * (255.0 / (levels - 1))).astype(np.intp)
+    pal = np.zeros((256, 3), dtype=np.uint8)
+    pal[: n_cls * levels] = table[:n_cls, grey].reshape(-1, 3)
+    pal[n_cls * levels] = table[n_cls, 0]  # unknown: its colour outright
+    pal[n_cls * levels + 1] = 0  # no cell
+    return levels, pal
 
 
 def overlay_cells(
@@ -119,12 +143,42 @@ def encode_png_rgb(rgb: np.ndarray, compress_level: int = 1) -> bytes:
             + chunk(b"IDAT", zlib.compress(rows.tobytes(), compress_level)) + chunk(b"IEND", b""))
 
 
-def save_overlay_png(path: str | Path, rgb: np.ndarray, compress_level: int = 1) -> Path:
-    """Write an RGB overlay (:func:`encode_png_rgb`, fast zlib level by
-    default: archives are large), atomically (temporary file, then rename)."""
+def encode_png_indexed(index: np.ndarray, colours: np.ndarray, compress_level: int = 1) -> bytes:
+    """An 8-bit palette image as PNG bytes (colour type 3, a ``PLTE`` chunk of
+    ``colours``), filter type 0 on every row, as :func:`encode_png_rgb`."""
+    import struct
+    import zlib
+
+    a = np.ascontiguousarray(index)
+    pal = np.ascontiguousarray(colours, dtype=np.uint8)
+    if a.dtype != np.uint8 or a.ndim != 2:
+        raise ValueError(f"encode_png_indexed: expected uint8 (h, w) indices, got {a.dtype} {a.shape}")
+    if pal.ndim != 2 or pal.shape[1] != 3 or not 1 <= pal.shape[0] <= 256:
+        raise ValueError(f"encode_png_indexed: expected (n <= 256, 3) colours, got {pal.shape}")
+    h, w = a.shape
+    rows = np.empty((h, 1 + w), dtype=np.uint8)
+    rows[:, 0] = 0
+    rows[:, 1:] = a
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    header = struct.pack(">IIBBBBB", w, h, 8, 3, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"PLTE", pal.tobytes())
+            + chunk(b"IDAT", zlib.compress(rows.tobytes(), compress_level)) + chunk(b"IEND", b""))
+
+
+def save_overlay_png(path: str | Path, image: np.ndarray, compress_level: int = 1,
+                     colours: np.ndarray | None = None) -> Path:
+    """Write an overlay, atomically (temporary file, then rename): RGB
+    (:func:`encode_png_rgb`), or palette indices with their ``colours``
+    (:func:`encode_png_indexed`); fast zlib level by default (archives are
+    large)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(path.name + ".tmp.png")
-    tmp.write_bytes(encode_png_rgb(rgb, compress_level))
+    data = encode_png_rgb(image, compress_level) if colours is None else encode_png_indexed(image, colours,
+                                                                                            compress_level)
+    tmp.write_bytes(data)
     tmp.replace(path)
     return path
