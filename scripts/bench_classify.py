@@ -147,21 +147,22 @@ if opts.get("dask"):
 startup = time.perf_counter() - t_start
 t = time.perf_counter()
 s = classify_archive(opts["inputs"], lib, opts["out"], resume=False, progress=False, num_workers=opts["workers"],
-                     overlays=opts["overlays"], client=client)
+                     overlays=opts["overlays"], client=client, partition_size=opts.get("partition_size"))
 dt = time.perf_counter() - t
 if client is not None:
     client.close()
     client.cluster.close()
 print(json.dumps({"images": s.run_images, "cells": s.run_cells, "seconds": dt, "startup_s": startup,
-                  "partitions": s.partitions, "stage_s": s.stage_s, "max_rss_mb": hwm_mb()}))
+                  "partitions": s.partitions, "stage_s": s.stage_s, "max_rss_mb": hwm_mb(),
+                  "worker_peak_rss_mb": s.worker_peak_rss_mb}))
 """
 
 
 def run_child(library: Path, inputs: str, out: Path, workers: int, overlays: bool, threads: int,
-              dask: str | None = None) -> dict:
+              dask: str | None = None, partition_size: int | None = None) -> dict:
     """``classify_archive`` in a fresh process (its own peak memory)."""
     opts = {"library": str(library), "inputs": inputs, "out": str(out), "workers": workers, "overlays": overlays,
-            "threads": threads, "dask": dask}
+            "threads": threads, "dask": dask, "partition_size": partition_size}
     r = subprocess.run([sys.executable, "-c", _CHILD, str(ROOT), json.dumps(opts)], capture_output=True, text=True)
     if r.returncode != 0:
         raise RuntimeError(f"benchmark child failed:\n{r.stderr[-3000:]}")
@@ -201,8 +202,13 @@ def bench_archive(n_images: int, workdir: Path, workers: int = 0, overlays: bool
     decode_s = time.perf_counter() - t
 
     images = str(workdir / "archive" / "images")
-    small = run_child(lib_path, str(quarter), workdir / "out_quarter", workers, overlays, threads)
-    full = run_child(lib_path, images, workdir / "out_full", workers, overlays, threads)
+    # One partition size for both sizes (the automatic one of the full
+    # archive): a worker holds a partition's rows until its part is written,
+    # so the memory bound is set by the partition and the batch, and the
+    # comparison shows that the archive's size adds nothing.
+    psize = max(16, -(-n_images // (8 * max(1, workers))))
+    small = run_child(lib_path, str(quarter), workdir / "out_quarter", workers, overlays, threads, partition_size=psize)
+    full = run_child(lib_path, images, workdir / "out_full", workers, overlays, threads, partition_size=psize)
     res = {
         "n_images": n_images,
         "workers": workers,
@@ -214,9 +220,12 @@ def bench_archive(n_images: int, workdir: Path, workers: int = 0, overlays: bool
         "ratio_to_decode": (full["images"] / full["seconds"]) / (n_images / decode_s),
         "max_rss_mb_full": full["max_rss_mb"],
         "max_rss_mb_quarter": small["max_rss_mb"],
+        "worker_peak_rss_mb_full": full["worker_peak_rss_mb"],
+        "worker_peak_rss_mb_quarter": small["worker_peak_rss_mb"],
         "quarter_images": small["images"],
         "stage_s_full": full["stage_s"],
         "partitions_full": full["partitions"],
+        "partition_size": psize,
     }
     if dask:
         d = run_child(lib_path, images, workdir / "out_dask", workers, overlays, 0, dask=dask)
@@ -231,6 +240,7 @@ def bench_archive(n_images: int, workdir: Path, workers: int = 0, overlays: bool
             "ratio_to_local_with_startup": (d["images"] / (d["seconds"] + d["startup_s"])) / res["classify_images_per_s"],
             "identical_labels": bool(same),
             "client_max_rss_mb": d["max_rss_mb"],
+            "worker_peak_rss_mb": d["worker_peak_rss_mb"],
         }
     return res
 
@@ -330,12 +340,14 @@ def main(argv=None) -> int:
               f"  = {100 * r['ratio_to_decode']:.0f}% of decode (target >= 70%)")
         print("  time by stage (s): " + ", ".join(f"{k} {v:.2f}" for k, v in r["stage_s_full"].items()))
         print(f"  peak RSS: {r['max_rss_mb_full']:.0f} MB for {n_img} images, {r['max_rss_mb_quarter']:.0f} MB for "
-              f"{r['quarter_images']}")
+              f"{r['quarter_images']} (this process); workers {r['worker_peak_rss_mb_full']:.0f} MB / "
+              f"{r['worker_peak_rss_mb_quarter']:.0f} MB")
         if "dask" in r:
             d = r["dask"]
             print(f"  dask {d['spec']:<8}{d['images_per_s']:>8.1f} images/s = {100 * d['ratio_to_local']:.0f}% of the "
                   f"local path (target >= 85%); {100 * d['ratio_to_local_with_startup']:.0f}% counting the cluster's "
-                  f"{d['startup_s']:.1f}s start; {d['partitions']} partitions; identical labels: {d['identical_labels']}")
+                  f"{d['startup_s']:.1f}s start; {d['partitions']} partitions; identical labels: {d['identical_labels']}; "
+                  f"worker peak RSS {d['worker_peak_rss_mb']:.0f} MB")
     n_pds = args.pds if args.pds is not None else (120 if args.quick else 300)
     if n_pds > 0:
         with tempfile.TemporaryDirectory() as tmp:

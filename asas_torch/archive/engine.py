@@ -91,6 +91,23 @@ class PartitionReport:
     skipped: list[tuple[str, str]] = field(default_factory=list)
     stage_s: dict = field(default_factory=lambda: {"load": 0.0, "describe": 0.0, "classify": 0.0, "write": 0.0})
     part_path: str | None = None
+    #: Peak resident memory of the process that ran the partition (MB).
+    peak_rss_mb: float = 0.0
+
+
+def peak_rss_mb() -> float:
+    """This process's peak resident memory in MB (Linux ``VmHWM``; else
+    ``ru_maxrss``)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
 class Engine:
@@ -268,4 +285,5 @@ def run_partition(partition: Partition, settings: ArchiveSettings,
         report.keys = [im["key"] for im in images]
         report.cells = table.num_rows
         stage["write"] += time.perf_counter() - t
+    report.peak_rss_mb = peak_rss_mb()
     return report

@@ -70,6 +70,8 @@ class ArchiveSummary:
     skipped: list = field(default_factory=list)
     stage_s: dict = field(default_factory=lambda: {"load": 0.0, "describe": 0.0, "classify": 0.0, "write": 0.0})
     engine: str = "local"
+    #: Largest peak resident memory of a process that ran a partition (MB).
+    worker_peak_rss_mb: float = 0.0
 
     @property
     def cells_per_s(self) -> float:
@@ -97,6 +99,7 @@ class ArchiveSummary:
                 "images_per_s": round(self.images_per_s, 2),
                 "partitions": self.partitions,
                 "engine": self.engine,
+                "worker_peak_rss_mb": round(self.worker_peak_rss_mb, 1),
                 "stage_s": {k: round(v, 3) for k, v in self.stage_s.items()},
             },
         }
@@ -302,6 +305,7 @@ def classify_archive(
         def on_report(rep: PartitionReport) -> None:
             summary.run_images += len(rep.keys)
             summary.run_cells += rep.cells
+            summary.worker_peak_rss_mb = max(summary.worker_peak_rss_mb, rep.peak_rss_mb)
             for k, v in rep.stage_s.items():
                 summary.stage_s[k] = summary.stage_s.get(k, 0.0) + v
             for path, reason in rep.skipped:
