@@ -209,6 +209,12 @@ class KNNClassifier:
     Args:
         k: neighbours (thesis: 25). Clipped to the library size at predict time.
         chunk_size: query rows per distance block (bounds memory).
+        proba_weights: what :meth:`predict_proba` returns: ``"uniform"`` the
+            vote shares (default), ``"distance"`` votes weighted by
+            ``1 / (distance + eps)`` (``eps`` = 1e-3 of the query's k-th
+            distance), the input of calibration
+            (:mod:`asas_torch.classify.calibration`). ``predict`` is the
+            majority vote either way.
 
     Example:
         >>> clf = KNNClassifier(k=1).fit(torch.tensor([[0.0], [1.0]]), torch.tensor([0, 1]))
@@ -216,9 +222,10 @@ class KNNClassifier:
         [1]
     """
 
-    def __init__(self, k: int = 25, chunk_size: int = 4096):
+    def __init__(self, k: int = 25, chunk_size: int = 4096, proba_weights: str = "uniform"):
         self.k = k
         self.chunk_size = chunk_size
+        self.proba_weights = proba_weights
 
     def fit(self, X: Any, y: Any, n_classes: int | None = None) -> "KNNClassifier":
         """Store the library.
@@ -274,8 +281,19 @@ class KNNClassifier:
         return _like_input(pred, X), _like_input(conf, X)
 
     def predict_proba(self, X: Any):
-        """Vote shares ``(M, C)``."""
-        return _like_input(vote(self._neighbor_labels(X), self.n_classes_)[1], X)
+        """Vote shares ``(M, C)`` (``proba_weights="uniform"``) or
+        distance-weighted vote shares (``"distance"``); rows sum to 1."""
+        if self.proba_weights == "uniform":
+            return _like_input(vote(self._neighbor_labels(X), self.n_classes_)[1], X)
+        if self.proba_weights != "distance":
+            raise ValueError(f"proba_weights: {self.proba_weights!r} is not one of uniform, distance")
+        k = self._k(None)
+        d, idx = knn_search(_as_tensor(X, "X"), self.X_, k, self.chunk_size, self.sq_norms_)
+        eps = 1e-3 * d[:, -1:].clamp_min(1e-12)
+        w = 1.0 / (d + eps)
+        onehot = torch.nn.functional.one_hot(self.y_[idx], self.n_classes_).to(w.dtype)
+        p = (onehot * w.unsqueeze(-1)).sum(1)
+        return _like_input((p / p.sum(1, keepdim=True)).to(torch.float32), X)
 
     def predict(self, X: Any):
         """Class indices ``(M,)``."""

@@ -12,8 +12,14 @@ with a per-class ``capacity``, :meth:`add` appends newly labelled cells and
 evicts the oldest of each class beyond it. Every change bumps
 :attr:`version`, which classifiers watch to re-learn adaptive IT thresholds.
 
-Saved files are ``torch.save`` dicts with ``format = "asas-terrain-library"``
-and ``format_version``; they load with ``weights_only=True``.
+Saved files are checked checkpoints (:mod:`asas_torch.checkpoint_io`):
+``torch.save`` dicts with ``format = "asas-terrain-library"`` and
+``format_version`` 2, a content SHA-256 over every tensor and field and a
+file SHA-256 trailer; they load with ``weights_only=True`` and any flipped
+byte is refused with :class:`LibraryError` naming the file. Version-1 files
+(no checksums) still load, with an
+:class:`~asas_torch.checkpoint_io.UncheckedCheckpointWarning`; re-save them
+(``TerrainLibrary.load(p).save(p)``) to add the checksums.
 """
 
 from __future__ import annotations
@@ -29,7 +35,9 @@ from torch import nn
 __all__ = ["LibraryError", "TerrainLibrary", "FORMAT", "FORMAT_VERSION", "file_sha256"]
 
 FORMAT = "asas-terrain-library"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Versions this code reads (1: before checksums, loaded with a warning).
+READABLE_VERSIONS = (1, 2)
 
 
 class LibraryError(ValueError):
@@ -255,9 +263,11 @@ class TerrainLibrary(nn.Module):
 
     # -------------------------------------------------------------- save/load
     def save(self, path: str | Path) -> Path:
-        """Write the library (atomically: temp file then rename)."""
+        """Write the library as a checked checkpoint (atomically: temp file,
+        fsync, rename; see :func:`asas_torch.checkpoint_io.save_checked`)."""
+        from asas_torch.checkpoint_io import save_checked
+
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         payload = {
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
@@ -274,10 +284,7 @@ class TerrainLibrary(nn.Module):
             "preprocess_config": self.preprocess_config,
             "groups": self.groups,
         }
-        tmp = path.with_name(path.name + ".tmp")
-        torch.save(payload, tmp)
-        tmp.replace(path)
-        return path
+        return save_checked(payload, path, what="terrain library")
 
     @classmethod
     def load(cls, path: str | Path, descriptor_config: Any = None) -> "TerrainLibrary":
@@ -292,19 +299,34 @@ class TerrainLibrary(nn.Module):
             LibraryError: the file is missing, not a library, of an unknown
                 format version, or built with another descriptor config.
         """
+        import warnings
+
+        from asas_torch.checkpoint_io import CheckpointError, UncheckedCheckpointWarning, load_checked
+
         path = Path(path)
-        if not path.is_file():
-            raise LibraryError(f"{path}: library file not found")
-        try:
-            data = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as exc:  # torch raises many types for a damaged file
-            raise LibraryError(f"{path}: not a readable library file ({type(exc).__name__}: {exc})") from None
-        if not isinstance(data, dict) or data.get("format") != FORMAT:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", UncheckedCheckpointWarning)
+            try:
+                data = load_checked(path, "library")
+            except CheckpointError as exc:
+                raise LibraryError(str(exc)) from None
+        unchecked = any(issubclass(w.category, UncheckedCheckpointWarning) for w in caught)
+        if data.get("format") != FORMAT:
             raise LibraryError(f"{path}: not an ASAS terrain library (missing format {FORMAT!r})")
         version = data.get("format_version")
-        if version != FORMAT_VERSION:
+        if version not in READABLE_VERSIONS:
             raise LibraryError(
-                f"{path}: library format_version {version!r} is not supported (this version reads {FORMAT_VERSION})"
+                f"{path}: library format_version {version!r} is not supported (this version reads "
+                f"{', '.join(map(str, READABLE_VERSIONS))})"
+            )
+        if unchecked:
+            if version >= 2:
+                raise LibraryError(f"{path}: a format_version {version} library must carry checksums; it is damaged")
+            warnings.warn(
+                f"{path}: terrain library format_version 1 has no checksum, so damage cannot be detected; "
+                f"loaded unchecked. Re-save it to add one: TerrainLibrary.load(p).save(p)",
+                UncheckedCheckpointWarning,
+                stacklevel=2,
             )
         missing = [k for k in ("classes", "descriptors", "labels", "intensities") if k not in data]
         if missing:

@@ -1,6 +1,7 @@
 """Data I/O: image readers (PNG/JPEG/TIFF/PDS), preprocessing and tiling,
-labelled-cell folders, scenes with label masks, a streaming archive loader,
-and the synthetic Mars-like generator (the embedded default data)."""
+labelled-cell folders, scenes with label masks, archive discovery and the
+archive index, and the synthetic Mars-like generator (the embedded default
+data)."""
 
 from asas_torch.data.cells import (
     CellFolderError,
@@ -18,7 +19,7 @@ from asas_torch.data.preprocess import (
     preprocess_images,
     tile,
 )
-from asas_torch.data.readers import IMAGE_SUFFIXES, ImageReadError, read_image
+from asas_torch.data.readers import IMAGE_SUFFIXES, ImageReadError, read_image, read_product
 from asas_torch.data.scenes import SceneCells, load_scene, read_mask, scene_cells
 from asas_torch.data.synthetic import (
     generate_scene,
@@ -44,6 +45,7 @@ __all__ = [
     "IMAGE_SUFFIXES",
     "ImageReadError",
     "read_image",
+    "read_product",
     "SceneCells",
     "load_scene",
     "read_mask",

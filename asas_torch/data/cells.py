@@ -34,6 +34,7 @@ __all__ = [
     "normalize_cells_by_group",
     "reference_mean_of",
     "group_from_filename",
+    "sol_from_filename",
     "CellFolderError",
 ]
 
@@ -58,6 +59,9 @@ class LabelledCells:
         files: each cell's file, relative to the folder root (``/`` separated).
         groups: each cell's source image / scene.
         intensities: ``(B,)`` float32 mean of each cell.
+        sols: each cell's sol (the manifest's ``sol`` column, else the
+            first number of a Mars-style file name; None when unknown), for
+            the sol splits of :mod:`asas_torch.classify.selection`.
     """
 
     cells: torch.Tensor
@@ -66,6 +70,7 @@ class LabelledCells:
     files: list[str]
     groups: list[str]
     intensities: torch.Tensor
+    sols: list | None = None
 
     def __len__(self) -> int:
         return int(self.cells.shape[0])
@@ -88,6 +93,7 @@ class LabelledCells:
             files=[self.files[i] for i in ids],
             groups=[self.groups[i] for i in ids],
             intensities=self.intensities[idx],
+            sols=None if self.sols is None else [self.sols[i] for i in ids],
         )
 
 
@@ -97,6 +103,12 @@ def group_from_filename(name: str) -> str:
     stem = Path(name).stem
     m = _MARS_NAME.match(stem)
     return f"{m.group(1)}_{m.group(2)}" if m else stem
+
+
+def sol_from_filename(name: str) -> int | None:
+    """The sol of a Mars-style cell name ``ms_<sol>_<n>_x..._y..._s50.png``, else None."""
+    m = _MARS_NAME.match(Path(name).stem)
+    return int(m.group(1)) if m else None
 
 
 def _find_manifest(root: Path, manifest) -> Path | None:
@@ -114,19 +126,22 @@ def _find_manifest(root: Path, manifest) -> Path | None:
     return path
 
 
-def _read_manifest(path: Path) -> dict[str, str]:
-    """Map of resolved cell path -> scene, from a manifest with ``file`` and
-    ``scene`` columns (``file`` relative to the manifest's folder)."""
+def _read_manifest(path: Path, column: str = "scene") -> dict[str, str]:
+    """Map of resolved cell path -> ``column`` (default the scene), from a
+    manifest with ``file`` and ``scene`` columns (``file`` relative to the
+    manifest's folder). A missing optional column gives an empty map."""
     with open(path, newline="") as fh:
         reader = csv.DictReader(fh)
         cols = reader.fieldnames or []
         if "file" not in cols or "scene" not in cols:
             raise CellFolderError(f"{path}: a manifest needs 'file' and 'scene' columns; found {', '.join(cols)}")
+        if column not in cols:
+            return {}
         base = Path(os.path.abspath(path.parent))
         out = {}
         for row in reader:
-            if row.get("file") and row.get("scene"):
-                out[os.path.normpath(base / row["file"])] = row["scene"]
+            if row.get("file") and row.get("scene") and row.get(column):
+                out[os.path.normpath(base / row["file"])] = row[column]
     return out
 
 
@@ -222,6 +237,11 @@ def load_cell_folder(
     mpath = _find_manifest(root, manifest)
     scenes = _read_manifest(mpath) if mpath is not None else {}
     groups = [scenes.get(os.path.normpath(os.path.abspath(p))) or group_from_filename(p.name) for p in files]
+    sol_map = _read_manifest(mpath, "sol") if mpath is not None else {}
+    sols = []
+    for p in files:
+        v = sol_map.get(os.path.normpath(os.path.abspath(p)))
+        sols.append(int(float(v)) if v not in (None, "") else sol_from_filename(p.name))
 
     return LabelledCells(
         cells=cells,
@@ -230,6 +250,7 @@ def load_cell_folder(
         files=[p.relative_to(root).as_posix() for p in files],
         groups=groups,
         intensities=cells.mean(dim=(1, 2, 3)),
+        sols=None if all(v is None for v in sols) else sols,
     )
 
 
