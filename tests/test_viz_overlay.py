@@ -71,3 +71,19 @@ def test_overlay_cells_equals_a_per_pixel_blend():
     # A float image is quantised to 8 bits first.
     got = overlay_cells(grey / 255.0, origins, labels, 10, classes)
     np.testing.assert_array_equal(got, _blend_reference(grey, label_map, classes, 0.45))
+
+
+def test_risk_and_terrain_palettes_share_no_colour():
+    """The report draws terrain and risk side by side: each risk colour is
+    far (RGB distance > 100) from every terrain colour, unknown and the
+    colours of classes added at run time included."""
+    from asas_torch.viz.colors import CLASS_COLORS, EXTRA_COLORS, RISK_COLORS
+
+    terrain = [np.array(c, float) for c in list(CLASS_COLORS.values()) + EXTRA_COLORS]
+    for level, colour in RISK_COLORS.items():
+        if level == "no data":
+            continue
+        d = min(np.linalg.norm(np.array(colour, float) - t) for t in terrain)
+        assert d > 100, (level, colour, d)
+    levels = [np.array(RISK_COLORS[k], float) for k in ("low", "medium", "high")]
+    assert min(np.linalg.norm(a - b) for i, a in enumerate(levels) for b in levels[i + 1:]) > 100

@@ -42,7 +42,7 @@ h1{font-size:1.5em;margin:.8em 0 .2em}h2{font-size:1.15em;margin:1.4em 0 .4em;bo
 a{color:#8cf}.muted{color:#aaa}.warn{color:#fc6}
 .step{display:flex;flex-wrap:wrap;gap:1em;align-items:flex-start}
 figure{margin:0;background:#0d0e10;padding:.4em;border:1px solid #333}
-figure img{display:block;max-width:100%;height:auto}
+figure img{display:block;width:100%;height:auto}
 figcaption{font-size:.8em;color:#bbb;margin-top:.3em}
 table{border-collapse:collapse;font-size:.85em}td,th{border:1px solid #444;padding:.2em .5em;text-align:left}
 th{background:#23262b}.grid td{text-align:center;min-width:6.5em;color:#111;font-weight:600}

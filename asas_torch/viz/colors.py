@@ -12,13 +12,17 @@ CLASS_COLORS: dict[str, tuple[int, int, int]] = {
     "big_rock": (150, 40, 160),
     "unknown": (0, 0, 0),
 }
-EXTRA_COLORS: list[tuple[int, int, int]] = [(230, 200, 30), (0, 200, 200), (200, 60, 120), (120, 120, 120)]
+EXTRA_COLORS: list[tuple[int, int, int]] = [(110, 70, 20), (0, 200, 200), (200, 60, 120), (120, 120, 120)]
 
-#: Risk levels (low / medium / high, and no data).
+#: Risk levels (low / medium / high, and no data). They share no colour with
+#: the terrain palette (SPEC fixes gravel green, so "low" is not green): the
+#: report shows both side by side, and each must read at a glance.
+#: tests/test_viz_overlay.py checks every risk colour is far from every
+#: terrain colour.
 RISK_COLORS: dict[str, tuple[int, int, int]] = {
-    "low": (40, 170, 60),
-    "medium": (240, 190, 20),
-    "high": (220, 30, 30),
+    "low": (235, 235, 235),
+    "medium": (250, 215, 0),
+    "high": (255, 0, 0),
     "no data": (90, 90, 90),
 }
 
