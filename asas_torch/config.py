@@ -36,6 +36,7 @@ __all__ = [
     "to_dict",
     "load_config",
     "apply_overrides",
+    "validate",
 ]
 
 
@@ -318,6 +319,126 @@ def _from_dict(cls: type, data: dict, where: str) -> Any:
     return cls(**kwargs)
 
 
+# --------------------------------------------------------------------------
+# Value checks (the types are checked by _convert; these are the ranges)
+# --------------------------------------------------------------------------
+
+
+def _positive(v) -> bool:
+    return v > 0
+
+
+def _non_negative(v) -> bool:
+    return v >= 0
+
+
+def _fraction(v) -> bool:
+    return 0.0 <= v <= 1.0
+
+
+def _all_positive(v) -> bool:
+    return len(v) > 0 and all(x > 0 for x in v)
+
+
+def _distinct_names(v) -> bool:
+    return len(v) > 0 and len(set(v)) == len(v) and all(isinstance(x, str) and x for x in v)
+
+
+def _terrain_names(v) -> bool:
+    from asas_torch.traffic.names import TERRAIN_NAME
+
+    return _distinct_names(v) and all(TERRAIN_NAME.fullmatch(x) for x in v)
+
+
+#: (section, field) -> (check, what the value must be).
+_VALUE_RULES: dict[tuple[str, str], tuple[Any, str]] = {
+    ("preprocess", "far_field_fraction"): (lambda v: 0.0 <= v < 1.0, "a fraction in [0, 1)"),
+    ("preprocess", "cell_size"): (_positive, "a positive number of pixels"),
+    ("descriptor", "scales"): (_all_positive, "a non-empty list of positive numbers"),
+    ("descriptor", "n_orientations"): (_positive, "a positive integer"),
+    ("descriptor", "window"): (_positive, "positive"),
+    ("descriptor", "n_textons"): (_positive, "a positive integer"),
+    ("descriptor", "textons_pixels_per_cell"): (_positive, "a positive integer"),
+    ("descriptor", "textons_scales"): (_all_positive, "a non-empty list of positive numbers"),
+    ("descriptor", "chunk_size"): (_positive, "a positive integer"),
+    ("descriptor", "kmeans_iters"): (_positive, "a positive integer"),
+    ("classifier", "k"): (_positive, "a positive integer"),
+    ("classifier", "classes"): (_distinct_names, "a non-empty list of distinct names"),
+    ("classifier", "chunk_size"): (_positive, "a positive integer"),
+    ("classifier", "fifo_capacity"): (_non_negative, "an integer >= 0 (0: unbounded)"),
+    ("classifier", "svm_C"): (_positive, "positive"),
+    ("traffic", "terrains"): (_terrain_names, "a non-empty list of distinct names of letters, digits, '_' or '-'"),
+    ("traffic", "queue_size"): (lambda v: v >= 4, "an integer >= 4"),
+    ("traffic", "slip_threshold"): (_fraction, "a fraction in [0, 1]"),
+    ("traffic", "rf_medium"): (_fraction, "a fraction in [0, 1]"),
+    ("traffic", "rf_high"): (_fraction, "a fraction in [0, 1]"),
+    ("traffic", "es_medium"): (_fraction, "a fraction in [0, 1]"),
+    ("traffic", "es_high"): (_fraction, "a fraction in [0, 1]"),
+    ("traffic", "reliable_fraction"): (_fraction, "a fraction in [0, 1]"),
+    ("traffic", "hsd_alpha"): (_fraction, "a fraction in [0, 1]"),
+    ("traffic", "hsd_min_increase"): (_fraction, "a fraction in [0, 1]"),
+    ("pipeline", "big_grid"): (_positive, "a positive integer"),
+    ("pipeline", "unknown_threshold"): (_fraction, "a fraction in [0, 1]"),
+    ("pipeline", "cell_unknown_threshold"): (_fraction, "a fraction in [0, 1]"),
+    ("pipeline", "camera_focal_px"): (_positive, "a positive number of pixels"),
+    ("pipeline", "camera_tilt_deg"): (lambda v: -90.0 < v < 90.0, "an angle in (-90, 90) degrees"),
+    ("pipeline", "position_tolerance"): (_non_negative, "a distance >= 0"),
+    ("read", "stretch_percentiles"): (
+        lambda v: len(v) == 2 and 0.0 <= v[0] < v[1] <= 100.0,
+        "two increasing percentiles in [0, 100]",
+    ),
+    ("read", "stretch_range"): (lambda v: len(v) == 2 and v[0] < v[1], "two increasing grey levels"),
+    ("read", "max_pixels"): (_positive, "a positive number of pixels"),
+}
+
+_SECTION_NAMES = {
+    PreprocessConfig: "preprocess",
+    DescriptorConfig: "descriptor",
+    ClassifierConfig: "classifier",
+    TrafficConfig: "traffic",
+    PipelineConfig: "pipeline",
+    ReadConfig: "read",
+}
+
+
+def validate(obj: Any, where: str | None = None) -> Any:
+    """Check the value ranges of a config (or one section); returns it.
+
+    Raises:
+        ConfigError: naming the field (``preprocess.cell_size``), the value
+            and what it must be.
+    """
+    if isinstance(obj, Config):
+        for f in dataclasses.fields(obj):
+            value = getattr(obj, f.name)
+            if dataclasses.is_dataclass(value):
+                validate(value, f.name)
+        return obj
+    section = where or _SECTION_NAMES.get(type(obj))
+    if section is None:
+        return obj
+    for f in dataclasses.fields(obj):
+        rule = _VALUE_RULES.get((section, f.name))
+        if rule is None:
+            continue
+        value = getattr(obj, f.name)
+        check, must = rule
+        try:
+            ok = bool(check(value))
+        except (TypeError, ValueError):
+            ok = False
+        if not ok:
+            raise ConfigError(f"{section}.{f.name}: {value!r} is not allowed; expected {must}")
+    if isinstance(obj, ClassifierConfig):
+        for i, r in enumerate(obj.it_rules):
+            if r.threshold is not None and not 0.0 <= r.threshold <= 1.0:
+                raise ConfigError(
+                    f"{section}.it_rules[{i}].threshold: {r.threshold!r} is not allowed; expected a mean "
+                    "intensity in [0, 1] or null (learn it)"
+                )
+    return obj
+
+
 def from_dict(cls: type, data: dict | None, source: str = "<dict>") -> Any:
     """Build the dataclass ``cls`` from ``data``, strictly.
 
@@ -328,7 +449,7 @@ def from_dict(cls: type, data: dict | None, source: str = "<dict>") -> Any:
     if not isinstance(data, dict):
         raise ConfigError(f"{source}: the top level must be a mapping, got {type(data).__name__}")
     try:
-        return _from_dict(cls, data, "")
+        return validate(_from_dict(cls, data, ""))
     except ConfigError as exc:
         raise ConfigError(f"{source}: {str(exc).lstrip(': ')}") from None
 
@@ -366,10 +487,18 @@ def apply_overrides(data: dict, overrides: typing.Iterable[str]) -> dict:
 def load_yaml(path: str | Path) -> dict:
     """Read a YAML mapping, with errors that name the file."""
     path = Path(path)
+    if path.exists() and not path.is_file():
+        raise ConfigError(f"{path}: is not a file (a folder?); a YAML config file was expected")
     if not path.is_file():
         raise ConfigError(f"{path}: config file not found")
+    raw = path.read_bytes()
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = raw[: exc.start].count(b"\n") + 1
+        raise ConfigError(f"{path}:{line}: not UTF-8 text (byte 0x{raw[exc.start]:02x})") from None
+    try:
+        data = yaml.safe_load(text) or {}
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: not valid YAML: {exc}") from None
     if not isinstance(data, dict):

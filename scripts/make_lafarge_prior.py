@@ -19,7 +19,7 @@ def main(argv=None) -> int:
     ap.add_argument("--root", default=str(Path(__file__).resolve().parents[1]), help="project root")
     args = ap.parse_args(argv)
     root = Path(args.root)
-    from asas_torch.traffic.simulate import LAFARGE_SEED
+    from asas_torch.traffic.simulate import LAFARGE_SEED, simulator_curves
     from asas_torch.traffic.sled import lafarge_prior, run_sled_test
     from asas_torch.viz.traffic import plot_simulator_curves, plot_slip_vs_slope
 
@@ -28,7 +28,7 @@ def main(argv=None) -> int:
     path = prior.save(root / "checkpoints" / "lafarge_prior.txt", bind=False)
     print(f"{path}: seed {LAFARGE_SEED}, N = 20, {prior.n_samples()} samples; "
           + ", ".join(f"{t} L2M/M2H {prior.thresholds(t)}" for t in prior.terrains))
-    print(plot_simulator_curves(root / "docs" / "img" / "traffic_simulator_curves.png"))
+    print(plot_simulator_curves(root / "docs" / "img" / "traffic_simulator_curves.png", *simulator_curves()))
     res = run_sled_test(prior=prior)
     last = res.steps[-1]
     print(plot_slip_vs_slope(res.model, "sand", root / "docs" / "img" / "traffic_sled_n20.png", mark=(last.pitch, last.slip)))

@@ -114,16 +114,17 @@ def test_real_mars_hog_library_smoke(mars_root, tmp_path):
 def test_demo_steps_build_classify_and_score(synthetic_cells_dir, tmp_path):
     from pathlib import Path
 
-    from asas_torch.classify.demo_steps import build_library, classify_archive
-    from asas_torch.cli.demo import DemoContext
+    from asas_torch.demo import DemoContext
+    from asas_torch.demo.steps import build_library, classify_archive
     from asas_torch.config import Config
     from asas_torch.data.synthetic import make_synthetic_archive
 
     pairs = make_synthetic_archive(tmp_path / "arc", 2, seed=7, size=(300, 300))
     ctx = DemoContext(out=tmp_path / "demo", config=Config(), quick=True)
     ctx.out.mkdir()
-    ctx.results.update(cells_dir=Path(synthetic_cells_dir), archive_images=[p[0] for p in pairs],
-                       archive_masks=[p[1] for p in pairs])
+    ctx.results.cells_dir = Path(synthetic_cells_dir)
+    ctx.results.archive_images = [p[0] for p in pairs]
+    ctx.results.archive_masks = [p[1] for p in pairs]
     build_library(ctx)
     classify_archive(ctx)
     assert (ctx.out / "library_hog.pt").is_file()

@@ -9,7 +9,7 @@ import torch
 
 from asas_torch.cli import main
 from asas_torch.config import Config
-from asas_torch.pipeline.demo_steps import make_drive
+from asas_torch.demo.drive import make_drive
 from asas_torch.pipeline.drive import DriveLogWarning
 from _libraries import small_library
 

@@ -88,23 +88,23 @@ class TestFiles:
 
 
 def test_demo_step_quick(tmp_path):
-    from asas_torch.cli.demo import DemoContext
     from asas_torch.config import Config
     from asas_torch.data.cells import load_cell_folder
-    from asas_torch.data.demo_steps import make_archive
+    from asas_torch.demo import DemoContext
+    from asas_torch.demo.steps import make_archive
 
     ctx = DemoContext(out=tmp_path, config=Config(), quick=True)
     make_archive(ctx)
-    assert len(ctx.results["archive_images"]) == 4 == len(ctx.results["archive_masks"])
-    assert all(p.is_file() for p in ctx.results["archive_images"])
-    lc = load_cell_folder(ctx.results["cells_dir"], classes=["sand", "bedrock", "gravel"])
+    assert len(ctx.results.archive_images) == 4 == len(ctx.results.archive_masks)
+    assert all(p.is_file() for p in ctx.results.archive_images)
+    lc = load_cell_folder(ctx.results.cells_dir, classes=["sand", "bedrock", "gravel"])
     assert lc.counts() == {"sand": 40, "bedrock": 40, "gravel": 40}
     # cells are cut from other scenes than the archive's: no cell matches the
     # archive image at its own position
-    archive = [read_image(p) for p in ctx.results["archive_images"]]
-    with open(ctx.results["cells_dir"] / "manifest.csv") as fh:
+    archive = [read_image(p) for p in ctx.results.archive_images]
+    with open(ctx.results.cells_dir / "manifest.csv") as fh:
         rows = list(csv.DictReader(fh))[::10]
     for r in rows:
         y, x, s = int(r["y"]), int(r["x"]), int(r["size"])
-        cell = read_image(ctx.results["cells_dir"] / r["file"])
+        cell = read_image(ctx.results.cells_dir / r["file"])
         assert all(np.abs(a[y : y + s, x : x + s] - cell).max() > 0.05 for a in archive)

@@ -44,7 +44,7 @@ def test_round_trip_identical(tmp_path):
     assert_same(m, back)
     assert back.seq_ == m.seq_
     text = path.read_text()
-    assert text.startswith("ASAS-TRAFFIC-MODEL 1\n")
+    assert text.startswith("ASAS-TRAFFIC-MODEL 2\n")  # version 2: journal and ingested lines
     # One line per queue: 46 bins x 3 metrics per terrain.
     assert sum(1 for line in text.splitlines() if line.startswith("q ")) == 4 * 46 * 3
     assert "\nq sand 4 slip " in text

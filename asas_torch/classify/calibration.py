@@ -64,10 +64,23 @@ def _labels(y: Any, n: int) -> np.ndarray:
     return y
 
 
-def reliability_bins(proba: Any, y: Any, n_bins: int = ECE_BINS) -> dict:
+def _top(p: np.ndarray, pred: Any) -> np.ndarray:
+    if pred is None:
+        return p.argmax(1)
+    if isinstance(pred, torch.Tensor):
+        pred = pred.detach().cpu().numpy()
+    pred = np.asarray(pred).reshape(-1).astype(np.int64)
+    if pred.shape[0] != p.shape[0]:
+        raise ValueError(f"pred: {pred.shape[0]} predictions for {p.shape[0]} probability rows")
+    return pred
+
+
+def reliability_bins(proba: Any, y: Any, n_bins: int = ECE_BINS, pred: Any = None) -> dict:
     """Per-bin mean confidence, accuracy and count of the top-label
     confidence (``n_bins`` equal-width bins on [0, 1]; a confidence of
-    exactly 1 falls in the last bin).
+    exactly 1 falls in the last bin). ``pred``: the method's predictions
+    when they are not the arg-max of ``proba`` (k-NN majority vote against
+    distance-weighted shares, IT); the confidence is then ``proba[pred]``.
 
     Returns:
         ``{"edges": (n_bins+1,), "confidence": (n_bins,), "accuracy":
@@ -75,8 +88,9 @@ def reliability_bins(proba: Any, y: Any, n_bins: int = ECE_BINS) -> dict:
     """
     p = _np2(proba)
     yy = _labels(y, p.shape[0])
-    conf = p.max(1)
-    correct = (p.argmax(1) == yy).astype(np.float64)
+    top = _top(p, pred)
+    conf = p[np.arange(p.shape[0]), top]
+    correct = (top == yy).astype(np.float64)
     edges = np.linspace(0.0, 1.0, n_bins + 1)
     b = np.clip(np.digitize(conf, edges[1:-1], right=True), 0, n_bins - 1)
     count = np.bincount(b, minlength=n_bins).astype(np.float64)
@@ -86,14 +100,14 @@ def reliability_bins(proba: Any, y: Any, n_bins: int = ECE_BINS) -> dict:
     return {"edges": edges, "confidence": mconf, "accuracy": macc, "count": count.astype(np.int64)}
 
 
-def expected_calibration_error(proba: Any, y: Any, n_bins: int = ECE_BINS) -> float:
+def expected_calibration_error(proba: Any, y: Any, n_bins: int = ECE_BINS, pred: Any = None) -> float:
     """ECE of the top-label confidence over ``n_bins`` equal-width bins.
 
     Example:
         >>> expected_calibration_error([[0.9, 0.1], [0.9, 0.1]], [0, 1])  # 90 % sure, 50 % right
         0.4
     """
-    r = reliability_bins(proba, y, n_bins)
+    r = reliability_bins(proba, y, n_bins, pred)
     n = r["count"].sum()
     if n == 0:
         return float("nan")
@@ -125,7 +139,7 @@ class TemperatureCalibrator:
         e = np.exp(z)
         return e / e.sum(1, keepdims=True)
 
-    def fit(self, proba: Any, y: Any) -> "TemperatureCalibrator":
+    def fit(self, proba: Any, y: Any, pred: Any = None) -> "TemperatureCalibrator":
         from scipy.optimize import minimize_scalar
 
         p = _np2(proba)
@@ -140,7 +154,7 @@ class TemperatureCalibrator:
         self.temperature_ = float(np.exp(res.x))
         return self
 
-    def transform(self, proba: Any):
+    def transform(self, proba: Any, pred: Any = None):
         if not hasattr(self, "temperature_"):
             raise RuntimeError("TemperatureCalibrator: call fit() first")
         p = _np2(proba)
@@ -161,22 +175,23 @@ class IsotonicCalibrator:
         [0.5, 1.0]
     """
 
-    def fit(self, proba: Any, y: Any) -> "IsotonicCalibrator":
+    def fit(self, proba: Any, y: Any, pred: Any = None) -> "IsotonicCalibrator":
         from sklearn.isotonic import IsotonicRegression
 
         p = _np2(proba)
         yy = _labels(y, p.shape[0])
-        conf = p.max(1)
-        correct = (p.argmax(1) == yy).astype(np.float64)
+        top = _top(p, pred)
+        conf = p[np.arange(p.shape[0]), top]
+        correct = (top == yy).astype(np.float64)
         self.model_ = IsotonicRegression(y_min=0.0, y_max=1.0, out_of_bounds="clip").fit(conf, correct)
         return self
 
-    def transform(self, proba: Any):
+    def transform(self, proba: Any, pred: Any = None):
         if not hasattr(self, "model_"):
             raise RuntimeError("IsotonicCalibrator: call fit() first")
         p = _np2(proba)
         n, c = p.shape
-        top = p.argmax(1)
+        top = _top(p, pred)
         conf = p[np.arange(n), top]
         new = np.clip(self.model_.predict(conf), 0.0, 1.0)
         rest = p.copy()
@@ -194,10 +209,10 @@ class IsotonicCalibrator:
 
 
 class _Identity:
-    def fit(self, proba, y):
+    def fit(self, proba, y, pred=None):
         return self
 
-    def transform(self, proba):
+    def transform(self, proba, pred=None):
         return proba
 
     def params(self) -> dict:
@@ -214,7 +229,7 @@ def make_calibrator(name: str):
     return CALIBRATORS[name]()
 
 
-def coverage_accuracy_curve(proba: Any, y: Any, thresholds: Any = None) -> dict:
+def coverage_accuracy_curve(proba: Any, y: Any, thresholds: Any = None, pred: Any = None) -> dict:
     """Coverage and accuracy of the cells kept when every cell whose
     top-label confidence is below a threshold is called "unknown".
 
@@ -225,8 +240,8 @@ def coverage_accuracy_curve(proba: Any, y: Any, thresholds: Any = None) -> dict:
     """
     p = _np2(proba)
     yy = _labels(y, p.shape[0])
-    conf = p.max(1)
-    pred = p.argmax(1)
+    pred = _top(p, pred)
+    conf = p[np.arange(p.shape[0]), pred]
     thr = np.round(np.linspace(0.0, 0.99, 100), 4) if thresholds is None else np.asarray(thresholds, np.float64)
     cov, acc, avg = [], [], []
     classes = np.unique(yy)

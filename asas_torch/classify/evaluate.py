@@ -79,6 +79,20 @@ class EvalSetup:
     adaptive_rule: str = "loo"
     #: Training epochs of the ``cnn`` method.
     cnn_epochs: int = 12
+    #: Calibrated confidence (:mod:`~asas_torch.classify.calibration`):
+    #: ``"none"`` skips it; ``"temperature"`` or ``"isotonic"`` fits that
+    #: calibrator per split on a grouped validation part of the training
+    #: cells, reports the ECE of the raw and both calibrated confidences
+    #: and uses the named one for reliability diagrams and the unknown
+    #: threshold.
+    calibration: str = "none"
+    #: Per-class average accuracy the unknown threshold must reach on the
+    #: validation cells (:func:`~asas_torch.classify.calibration.choose_unknown_threshold`).
+    unknown_target: float = 0.9
+    #: Grouping of the inner validation folds the calibrators learn from:
+    #: ``"scene"``, ``"sol-range"``, or ``"auto"`` (sol ranges under the sol
+    #: protocols, scenes otherwise).
+    calibration_groups: str = "auto"
     #: The descriptor learns nothing and is positively homogeneous in the
     #: image scale (D(a x) = a^p D(x): HOG, GIST). Then it runs once on all
     #: cells and every fold reuses the result (see :func:`evaluate`).
@@ -132,7 +146,7 @@ def library_loo_predictions(descriptors, labels, groups, k: int, n_classes: int)
 
 
 def _run_split(train, test, setup: EvalSetup, seed: int, timings: dict,
-               cached=None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+               cached=None, probas: dict | None = None) -> dict[str, tuple[np.ndarray, np.ndarray]]:
     """Predictions of every method on one split: ``{method: (y_true, y_pred)}``.
 
     ``cached`` = (train descriptors, test descriptors, train unit
@@ -227,10 +241,164 @@ def _run_split(train, test, setup: EvalSetup, seed: int, timings: dict,
         t0 = time.perf_counter()
         record("cnn", cnn.predict(test_n.cells), time.perf_counter() - t0)
         timings["cnn_flops_per_cell"] = cnn.flops_per_cell(int(test_n.cells.shape[-1]))
+    if probas is not None and setup.calibration != "none":
+        _calibrate_split(train_n, test_n, d_tr, d_te, setup, seed, probas)
     return out
 
 
-def evaluate(train, setup: EvalSetup, test=None, folds: int = 5, seed: int = 0, progress: bool | None = None) -> dict:
+#: Methods with a calibrated ``predict_proba`` in the harness (knn_cv's
+#: inner selection of k is left out).
+CALIBRATED_METHODS = ("nn", "knn", "knn_it_fixed", "knn_it_adaptive", "svm", "svm_it_adaptive", "cnn")
+
+
+def _swap_changed(proba: torch.Tensor, before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
+    """IT moves a cell from class s to t: swap those two probabilities, so
+    the confidence of the IT label is what the classifier gave s."""
+    p = proba.clone()
+    rows = (before != after).nonzero().flatten()
+    if rows.numel():
+        s, t = before[rows], after[rows]
+        ps, pt = p[rows, s].clone(), p[rows, t].clone()
+        p[rows, s], p[rows, t] = pt, ps
+    return p
+
+
+def method_probas(setup: EvalSetup, train, d_tr, test, d_te, n_classes: int, seed: int,
+                  methods=None) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
+    """``{method: (predictions, probabilities)}`` of every calibrated method
+    fitted on ``train`` (LabelledCells + descriptors ``d_tr``) and applied
+    to ``test``: k-NN distance-weighted votes (``proba_weights="distance"``;
+    the prediction stays the majority vote), IT as a swap of the two
+    classes it exchanges, SVM softmax of decision values, CNN softmax."""
+    methods = set(setup.methods if methods is None else methods) & set(CALIBRATED_METHODS)
+    rules = _rule_indices(setup.it_rules, list(setup.classes))
+    y_tr = train.labels
+    out = {}
+    if "nn" in methods:
+        clf = KNNClassifier(1, proba_weights="distance").fit(d_tr, y_tr, n_classes)
+        out["nn"] = (clf.predict(d_te), clf.predict_proba(d_te))
+    if methods & {"knn", "knn_it_fixed", "knn_it_adaptive"}:
+        clf = KNNClassifier(setup.k, proba_weights="distance").fit(d_tr, y_tr, n_classes)
+        pred, proba = clf.predict(d_te), clf.predict_proba(d_te)
+        if "knn" in methods:
+            out["knn"] = (pred, proba)
+        for mode in ("fixed", "adaptive"):
+            name = f"knn_it_{mode}"
+            if name in methods:
+                loo = None
+                if mode == "adaptive" and setup.adaptive_rule == "loo":
+                    loo = library_loo_predictions(d_tr, y_tr, train.groups, setup.k, n_classes)
+                it = IntensityThresholder(rules, mode, setup.adaptive_rule).fit(train.intensities, y_tr, loo)
+                p2 = torch.as_tensor(it.transform(pred, test.intensities))
+                out[name] = (p2, _swap_changed(proba, pred, p2))
+    if methods & {"svm", "svm_it_adaptive"}:
+        svm = SVMClassifier(setup.svm_kernel, setup.svm_C).fit(d_tr, y_tr, n_classes)
+        pred, proba = svm.predict_with_confidence(d_te)[0], svm.predict_proba(d_te)
+        if "svm" in methods:
+            out["svm"] = (pred, proba)
+        if "svm_it_adaptive" in methods:
+            loo = None
+            if setup.adaptive_rule == "loo":
+                loo = library_loo_predictions(d_tr, y_tr, train.groups, setup.k, n_classes)
+            it = IntensityThresholder(rules, "adaptive", setup.adaptive_rule).fit(train.intensities, y_tr, loo)
+            p2 = torch.as_tensor(it.transform(pred, test.intensities))
+            out["svm_it_adaptive"] = (p2, _swap_changed(proba, pred, p2))
+    if "cnn" in methods:
+        from .cnn import CNNClassifier
+
+        cnn = CNNClassifier(epochs=setup.cnn_epochs, seed=seed).fit(train.cells, y_tr, n_classes)
+        proba = cnn.predict_proba(test.cells).detach()
+        out["cnn"] = (proba.argmax(1), proba)
+    return {k: (torch.as_tensor(p).long(), torch.as_tensor(q).float()) for k, (p, q) in out.items()}
+
+
+def validation_folds(cells, seed: int = 0, by: str = "scene", n_folds: int = 4):
+    """Grouped inner folds of training cells whose out-of-fold predictions
+    calibrate: ``by="sol-range"`` uses ``n_folds`` contiguous sol ranges
+    (falling back to scenes when the cells have too few sols), ``"scene"``
+    scene-grouped folds. Every training cell is a validation cell once, so
+    the calibration set is as large and as varied as the training set."""
+    from .selection import SolSplitError, sol_range_folds
+
+    if by == "sol-range" and cells.sols is not None:
+        try:
+            return sol_range_folds(cells.sols, n_folds)[0]
+        except SolSplitError:
+            pass
+    return grouped_folds(cells.groups, cells.labels, min(n_folds, len(set(cells.groups))), seed)
+
+
+def _calibrate_split(train_n, test_n, d_tr, d_te, setup: EvalSetup, seed: int, probas: dict) -> None:
+    """Out-of-fold probabilities of the training cells (grouped inner
+    folds, :func:`validation_folds`) fit the calibrators (temperature and
+    isotonic); the methods refitted on all training cells give the test
+    probabilities, to which both calibrators are applied; appended to
+    ``probas``."""
+    from .calibration import make_calibrator
+
+    n_classes = len(setup.classes)
+    parts: dict = {}
+    for fit_i, val_i in validation_folds(train_n, seed, setup.extra.get("_val_by", "scene")):
+        fi, vi = torch.as_tensor(fit_i), torch.as_tensor(val_i)
+        for name, (p, q) in method_probas(setup, train_n.subset(fi), d_tr[fi], train_n.subset(vi), d_tr[vi],
+                                          n_classes, seed).items():
+            parts.setdefault(name, []).append((p, q, train_n.labels[vi]))
+    val = {n: tuple(torch.cat([x[j] for x in v]) for j in range(3)) for n, v in parts.items()}
+    te = method_probas(setup, train_n, d_tr, test_n, d_te, n_classes, seed)
+    y_te = test_n.labels
+    for name, (pred, raw) in te.items():
+        vpred, vraw, y_val = val[name]
+        entry = probas.setdefault(name, {"y": [], "pred": [], "raw": [], "val_y": [], "val_pred": [], "val_raw": [],
+                                         "temperature": [], "isotonic": [], "val_temperature": [],
+                                         "val_isotonic": [], "params": []})
+        entry["y"].append(y_te)
+        entry["pred"].append(pred)
+        entry["raw"].append(raw)
+        entry["val_y"].append(y_val)
+        entry["val_pred"].append(vpred)
+        entry["val_raw"].append(vraw)
+        params = {}
+        for cal_name in ("temperature", "isotonic"):
+            cal = make_calibrator(cal_name).fit(vraw.numpy(), y_val.numpy(), vpred.numpy())
+            entry[cal_name].append(torch.as_tensor(cal.transform(raw.numpy(), pred.numpy())))
+            entry[f"val_{cal_name}"].append(torch.as_tensor(cal.transform(vraw.numpy(), vpred.numpy())))
+            params[cal_name] = cal.params()
+        entry["params"].append(params)
+
+
+def calibration_summary(probas: dict, setup: EvalSetup) -> dict:
+    """Pooled ECE (15 equal-width bins) of raw, temperature- and
+    isotonic-calibrated confidences per method, reliability bins, the
+    validation and test coverage-accuracy curves and the chosen unknown
+    threshold (on the validation cells, with ``setup.calibration``)."""
+    from .calibration import (ECE_BINS, choose_unknown_threshold, coverage_accuracy_curve,
+                              expected_calibration_error, reliability_bins)
+
+    out = {}
+    for name, e in probas.items():
+        cat = {k: torch.cat(v) for k, v in e.items() if k != "params"}
+        y, pred = cat["y"].numpy(), cat["pred"].numpy()
+        m = {"bins": ECE_BINS, "calibrator": setup.calibration, "params": e["params"]}
+        for kind in ("raw", "temperature", "isotonic"):
+            m[f"ece_{kind}"] = expected_calibration_error(cat[kind].numpy(), y, ECE_BINS, pred)
+            r = reliability_bins(cat[kind].numpy(), y, ECE_BINS, pred)
+            m[f"reliability_{kind}"] = {k: [None if (isinstance(x, float) and np.isnan(x)) else x
+                                            for x in np.asarray(v).tolist()] for k, v in r.items()}
+        chosen = setup.calibration
+        vcurve = coverage_accuracy_curve(cat[f"val_{chosen}"].numpy(), cat["val_y"].numpy(), pred=cat["val_pred"].numpy())
+        tcurve = coverage_accuracy_curve(cat[chosen].numpy(), y, pred=pred)
+        thr = choose_unknown_threshold(vcurve, setup.unknown_target)
+        # What the chosen threshold gives on the test cells.
+        i = int(np.argmin(np.abs(np.asarray(tcurve["threshold"]) - thr["threshold"])))
+        thr["test_coverage"], thr["test_average"] = tcurve["coverage"][i], tcurve["average"][i]
+        m.update({"coverage_val": vcurve, "coverage_test": tcurve, "unknown_threshold": thr})
+        out[name] = m
+    return out
+
+
+def evaluate(train, setup: EvalSetup, test=None, folds: int = 5, seed: int = 0, progress: bool | None = None,
+             group_by: str = "scene", split: str | None = None, sol_cut: int | None = None,
+             test_fraction: float = 0.3) -> dict:
     """Score every method of ``setup``; returns the metrics.json dict.
 
     Args:
@@ -241,6 +409,13 @@ def evaluate(train, setup: EvalSetup, test=None, folds: int = 5, seed: int = 0, 
             folds of whole groups.
         folds: number of grouped folds (without ``test``).
         seed: fold assignment seed.
+        group_by: ``"scene"`` (StratifiedGroupKFold over panoramas) or
+            ``"sol-range"`` (``folds`` contiguous sol ranges,
+            :func:`~asas_torch.classify.selection.sol_range_folds`).
+        split: ``"sol"``: one split of ``train``, earlier sols train, later
+            sols test (cut at ``sol_cut``, else chosen by
+            :func:`~asas_torch.classify.selection.sol_cut` for
+            ``test_fraction``); overrides ``folds``/``group_by``.
 
     Returns:
         ``{"descriptor", "classes", "protocol", "methods": {name: summary}, ...}``
@@ -258,18 +433,41 @@ def evaluate(train, setup: EvalSetup, test=None, folds: int = 5, seed: int = 0, 
         raise ValueError(f"test: classes {test.classes} differ from the requested {classes}")
     timings: dict = {}
     conf = {m: np.zeros((len(classes), len(classes)), dtype=np.int64) for m in setup.methods}
+    if group_by not in ("scene", "sol-range"):
+        raise ValueError(f"group_by: {group_by!r} is not one of scene, sol-range")
+    if split not in (None, "sol"):
+        raise ValueError(f"split: {split!r} is not one of sol (or None)")
     if test is not None:
         splits = [(train, test)]
         index_pairs = [(None, None)]
         protocol = {"type": "train/test", "n_train": len(train), "n_test": len(test)}
+    elif split == "sol":
+        from .selection import sol_split
+
+        tr, te, cut = sol_split(train.sols, train.labels, test_fraction, sol_cut)
+        index_pairs = [(tr, te)]
+        splits = [(train.subset(torch.as_tensor(tr)), train.subset(torch.as_tensor(te)))]
+        sols = np.asarray(train.sols)
+        protocol = {"type": "sol-split", "cut": cut, "train_sols": [int(sols[tr].min()), int(sols[tr].max())],
+                    "test_sols": [int(sols[te].min()), int(sols[te].max())],
+                    "n_train": len(tr), "n_test": len(te),
+                    "train_counts": splits[0][0].counts(), "test_counts": splits[0][1].counts()}
     else:
-        pairs = grouped_folds(train.groups, train.labels, folds, seed)
+        if group_by == "sol-range":
+            from .selection import sol_range_folds
+
+            pairs, ranges = sol_range_folds(train.sols, folds)
+        else:
+            pairs = grouped_folds(train.groups, train.labels, folds, seed)
         index_pairs = pairs
         splits = [(train.subset(torch.as_tensor(tr)), train.subset(torch.as_tensor(te))) for tr, te in pairs]
-        protocol = {"type": "grouped-cv", "folds": folds, "group_by": "scene", "seed": seed,
+        protocol = {"type": "grouped-cv", "folds": folds, "group_by": group_by, "seed": seed,
                     "n_cells": len(train), "n_groups": len(set(train.groups))}
+        if group_by == "sol-range":
+            protocol["sol_ranges"] = [list(r) for r in ranges]
+            protocol["fold_counts"] = [te_cells.counts() for _, te_cells in splits]
     cache = None
-    if setup.homogeneous and test is None:
+    if setup.homogeneous and (test is None):
         # Every fold scales each scene to its training reference mean r. For a
         # descriptor with D(a x) = a^p D(x) that multiplies all descriptors of
         # the fold by r^p and all intensities by r: k-NN rankings, the
@@ -283,13 +481,16 @@ def evaluate(train, setup: EvalSetup, test=None, folds: int = 5, seed: int = 0, 
         timings["describe_s"] = time.perf_counter() - t0
         timings["described"] = len(unit)
         cache = (d_all, unit.intensities)
+    probas: dict = {}
     for (tr, te), (tr_idx, te_idx) in tqdm(list(zip(splits, index_pairs)), desc="eval splits",
                                          disable=None if progress is None else not progress):
         cached = None
         if cache is not None:
             ti, si = torch.as_tensor(tr_idx), torch.as_tensor(te_idx)
             cached = (cache[0][ti], cache[0][si], cache[1][ti], cache[1][si])
-        for name, (yt, yp) in _run_split(tr, te, setup, seed, timings, cached).items():
+        setup.extra["_val_by"] = (setup.calibration_groups if setup.calibration_groups != "auto" else
+                                  "sol-range" if (split == "sol" or group_by == "sol-range") else "scene")
+        for name, (yt, yp) in _run_split(tr, te, setup, seed, timings, cached, probas).items():
             conf[name] += confusion_matrix(yt, yp, len(classes))
     n_test = int(sum(len(te) for _, te in splits))
     methods = {}
@@ -315,7 +516,9 @@ def evaluate(train, setup: EvalSetup, test=None, folds: int = 5, seed: int = 0, 
     if "cnn_fit_s" in timings:
         result["cnn"] = {"epochs": setup.cnn_epochs, "fit_s": timings["cnn_fit_s"],
                          "flops_per_cell": timings["cnn_flops_per_cell"]}
-    result.update(setup.extra)
+    if probas:
+        result["calibration"] = calibration_summary(probas, setup)
+    result.update({k: v for k, v in setup.extra.items() if not k.startswith("_")})
     return result
 
 
@@ -369,6 +572,8 @@ def write_outputs(metrics: dict, out_dir: str | Path, config_dict: dict | None =
         source = "raw cells" if name == "cnn" else metrics.get("descriptor", "")
         save_confusion_png(out / f"confusion_{name}.png", m["confusion"], metrics["classes"],
                            f"{source} {name}: avg {_pct(m['average'])}")
+    if metrics.get("calibration"):
+        _write_calibration(metrics, out)
     if config_dict is not None:
         import yaml
 
@@ -395,10 +600,45 @@ def write_outputs(metrics: dict, out_dir: str | Path, config_dict: dict | None =
     return out
 
 
+def _write_calibration(metrics: dict, out: Path) -> None:
+    """reliability_<method>.png, coverage_accuracy.png / .csv and
+    calibration.md (ECE raw / temperature / isotonic, chosen threshold)."""
+    import csv
+
+    from .calibration import save_coverage_png, save_reliability_png
+
+    cal = metrics["calibration"]
+    chosen = next(iter(cal.values()))["calibrator"]
+    lines = [f"ECE of the top-label confidence, {next(iter(cal.values()))['bins']} equal-width bins; "
+             f"calibrators fitted on a grouped validation part of each training split.", "",
+             "| method | ECE raw | ECE temperature | ECE isotonic | unknown threshold "
+             f"({chosen}) | val coverage / avg | test coverage / avg |", "|---|---|---|---|---|---|---|"]
+    for name, m in cal.items():
+        save_reliability_png(out / f"reliability_{name}.png", m["reliability_raw"], m[f"reliability_{chosen}"],
+                             f"{metrics.get('descriptor', '')} {name}", m["ece_raw"], m[f"ece_{chosen}"])
+        t = m["unknown_threshold"]
+        lines.append(f"| {name} | {m['ece_raw']:.3f} | {m['ece_temperature']:.3f} | {m['ece_isotonic']:.3f} | "
+                     f"{t['threshold']:.2f} | {_pct(t['coverage'])} / {_pct(t['average'])} | "
+                     f"{_pct(t['test_coverage'])} / {_pct(t['test_average'])} |")
+    lines += ["", "Threshold rule: " + "; ".join(sorted({m["unknown_threshold"]["rule"] for m in cal.values()}))]
+    (out / "calibration.md").write_text("\n".join(lines) + "\n")
+    save_coverage_png(out / "coverage_accuracy.png", {n: m["coverage_test"] for n, m in cal.items()},
+                      f"test cells, {chosen}-calibrated confidence")
+    with open(out / "coverage_accuracy.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["method", "split", "threshold", "coverage", "accuracy", "average"])
+        for name, m in cal.items():
+            for part in ("val", "test"):
+                c = m[f"coverage_{part}"]
+                for row in zip(c["threshold"], c["coverage"], c["accuracy"], c["average"]):
+                    w.writerow([name, part, *row])
+
+
 def cross_validate(cells, descriptor_config, classes=None, methods=REQUIRED_METHODS, folds: int = 5, seed: int = 0,
                    k: int = 15, it_rules=(("gravel", "bedrock", None),), intensity_normalization: str = "none",
                    adaptive_rule: str = "loo", svm_kernel: str = "linear", svm_C: float = 3.0,
-                   test=None) -> dict:
+                   test=None, group_by: str = "scene", split: str | None = None, calibration: str = "none",
+                   sol_cut: int | None = None, calibration_groups: str = "auto") -> dict:
     """:func:`evaluate` for a descriptor config (dict or DescriptorConfig):
     the one-call form the sweep scripts use. HOG and GIST use the exact
     one-pass shortcut (``homogeneous``); textons are refitted per fold."""
@@ -409,6 +649,8 @@ def cross_validate(cells, descriptor_config, classes=None, methods=REQUIRED_METH
         descriptor_factory=lambda: build_descriptor(cfg), classes=list(classes or cells.classes), k=k,
         it_rules=it_rules, intensity_normalization=intensity_normalization, svm_kernel=svm_kernel, svm_C=svm_C,
         methods=methods, descriptor_name=cfg.get("name", ""), adaptive_rule=adaptive_rule,
-        homogeneous=cfg.get("name") in ("hog", "gist"),
+        homogeneous=cfg.get("name") in ("hog", "gist"), calibration=calibration,
+        calibration_groups=calibration_groups,
     )
-    return evaluate(cells, setup, test=test, folds=folds, seed=seed, progress=False)
+    return evaluate(cells, setup, test=test, folds=folds, seed=seed, progress=False, group_by=group_by,
+                    split=split, sol_cut=sol_cut)

@@ -8,6 +8,7 @@ rows are kept (SPEC.md section 2: batch jobs warn, skip and go on).
 from __future__ import annotations
 
 import csv
+import io
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +22,16 @@ _REQUIRED = ("terrain", "pitch", "slip")
 
 
 class LogError(ValueError):
-    """A log file cannot be read at all (missing file or columns)."""
+    """A log file cannot be read at all (not a file, no header, missing
+    columns, not CSV); the message names the file (and line)."""
+
+
+def _non_utf8(text: str) -> str | None:
+    """The first undecodable byte (kept as a surrogate escape), as ``0x..``."""
+    for ch in text:
+        if "\udc80" <= ch <= "\udcff":
+            return f"0x{ord(ch) - 0xDC00:02x}"
+    return None
 
 
 @dataclass
@@ -63,58 +73,92 @@ def csv_number(row: dict, name: str, default: float | None = None) -> float:
     return value
 
 
-def read_log(path: str | Path, terrains: list[str] | None = None) -> DriveLog:
+def read_log(
+    path: str | Path, terrains: list[str] | None = None, data: bytes | None = None, after_line: int = 0
+) -> DriveLog:
     """Read a drive log, checking every row.
 
     Args:
         path: the CSV file (header row with at least terrain, pitch, slip).
-        terrains: if given, a row with another terrain is rejected.
+        terrains: if given, a row with another terrain is rejected (a name
+            is always checked: letters, digits, ``_``, ``-``).
+        data: the file's bytes, if already read (``path`` then only names it).
+        after_line: rows ending at or before this line are not read (an
+            ingest that already took them).
 
     Returns:
         :class:`DriveLog` of the good rows; ``errors`` lists the others with
         their line numbers.
 
     Raises:
-        FileNotFoundError, LogError: when the file or its header is unusable.
+        FileNotFoundError, LogError: when the file or its header is unusable
+        (a row that is not UTF-8 text is a bad row, reported by line).
     """
+    from asas_torch.traffic.names import check_terrain_name
+
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: log file not found")
+    if data is None:
+        if path.exists() and not path.is_file():
+            raise LogError(f"{path}: is not a file (a folder?); a CSV drive log was expected")
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: log file not found")
+        data = path.read_bytes()
     rows: dict[str, list] = {c: [] for c in COLUMNS}
     lines: list[int] = []
     errors: list[str] = []
-    with open(path, newline="") as fh:
-        reader = csv.DictReader(fh)
-        header = [h.strip() for h in (reader.fieldnames or [])]
-        missing = [c for c in _REQUIRED if c not in header]
-        if missing:
-            raise LogError(f"{path}: missing column(s) {', '.join(missing)}; expected {', '.join(COLUMNS)}")
-        reader.fieldnames = header
-        for i, row in enumerate(reader):
-            lineno = reader.line_num
-            try:
-                terrain = (row.get("terrain") or "").strip()
-                if not terrain:
-                    raise ValueError("terrain: missing")
-                if terrains is not None and terrain not in terrains:
-                    raise ValueError(f"terrain: {terrain!r} is not known; known: {', '.join(terrains)}")
-                t = csv_number(row, "time", float(i))
-                pitch = csv_number(row, "pitch", None)
-                slip = csv_number(row, "slip", None)
-                if not -1.0 <= slip <= 1.0:
-                    raise ValueError(f"slip: {slip!r} is outside -1..1 (a fraction: 0.25 = 25%)")
-                sink = csv_number(row, "sinkage", 0.0)
-                if sink < 0:
-                    raise ValueError(f"sinkage: must be >= 0, got {sink!r}")
-                rough = csv_number(row, "roughness", 0.0)
-                if rough < 0:
-                    raise ValueError(f"roughness: must be >= 0, got {rough!r}")
-            except ValueError as exc:
-                errors.append(f"{path}:{lineno}: {exc}")
-                continue
-            for key, value in zip(COLUMNS, (t, terrain, pitch, slip, sink, rough)):
-                rows[key].append(value)
-            lines.append(lineno)
+    text = data.decode("utf-8", errors="surrogateescape")
+    reader = csv.DictReader(io.StringIO(text, newline=""))
+    try:
+        fieldnames = reader.fieldnames
+    except csv.Error as exc:
+        raise LogError(f"{path}:1: not a CSV header ({exc})") from None
+    header = [h.strip() for h in (fieldnames or [])]
+    bad = _non_utf8("".join(header))
+    if bad:
+        raise LogError(f"{path}:1: the header is not UTF-8 text (byte {bad})")
+    missing = [c for c in _REQUIRED if c not in header]
+    if missing:
+        raise LogError(f"{path}: missing column(s) {', '.join(missing)}; expected {', '.join(COLUMNS)}")
+    reader.fieldnames = header
+    i = -1
+    while True:
+        try:
+            row = next(reader)
+        except StopIteration:
+            break
+        except csv.Error as exc:
+            raise LogError(f"{path}:{reader.line_num}: not CSV ({exc})") from None
+        i += 1
+        lineno = reader.line_num
+        if lineno <= after_line:
+            continue
+        try:
+            bad = _non_utf8("".join(str(v) for v in row.values() if v is not None))
+            if bad:
+                raise ValueError(f"the row is not UTF-8 text (byte {bad})")
+            terrain = (row.get("terrain") or "").strip()
+            if not terrain:
+                raise ValueError("terrain: missing")
+            check_terrain_name(terrain)
+            if terrains is not None and terrain not in terrains:
+                raise ValueError(f"terrain: {terrain!r} is not known; known: {', '.join(terrains)}")
+            t = csv_number(row, "time", float(i))
+            pitch = csv_number(row, "pitch", None)
+            slip = csv_number(row, "slip", None)
+            if not -1.0 <= slip <= 1.0:
+                raise ValueError(f"slip: {slip!r} is outside -1..1 (a fraction: 0.25 = 25%)")
+            sink = csv_number(row, "sinkage", 0.0)
+            if sink < 0:
+                raise ValueError(f"sinkage: must be >= 0, got {sink!r}")
+            rough = csv_number(row, "roughness", 0.0)
+            if rough < 0:
+                raise ValueError(f"roughness: must be >= 0, got {rough!r}")
+        except ValueError as exc:
+            errors.append(f"{path}:{lineno}: {exc}")
+            continue
+        for key, value in zip(COLUMNS, (t, terrain, pitch, slip, sink, rough)):
+            rows[key].append(value)
+        lines.append(lineno)
     return DriveLog(
         time=np.asarray(rows["time"], dtype=np.float64),
         terrain=np.asarray(rows["terrain"], dtype=object),

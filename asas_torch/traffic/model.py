@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import numbers
+import os
 from collections import Counter
 from dataclasses import dataclass, fields
 from pathlib import Path
@@ -53,6 +54,22 @@ OPTION_DEFAULTS: dict[str, Any] = {
 }
 _NEGATIVE_PITCH = ("skip", "abs")
 _FIELDS = ("expected_slip", "max_slip", "expected_sinkage", "max_sinkage", "risk_factor", "n_high_slip", "samples")
+
+
+def queue_bytes(queue_size: int, n_terrains: int) -> int:
+    """Bytes of the regular and HSD queue tensors for ``queue_size`` N."""
+    from asas_torch.traffic.queues import spare_for
+
+    return 2 * n_terrains * N_BINS * len(METRICS) * (queue_size + spare_for(queue_size)) * 8
+
+
+def memory_limit() -> int:
+    """Half the machine's physical memory (8 GiB where it cannot be read):
+    the most the queues may take."""
+    try:
+        return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") // 2
+    except (ValueError, OSError, AttributeError):
+        return 8 << 30
 
 
 class TrafficInputError(ValueError):
@@ -204,7 +221,7 @@ class TrafficabilityModel:
             raise ValueError(f"terrains: expected distinct names, got {names}")
         for name in names:
             self._check_terrain_name(name, names=[])
-        self._check_queue_size(queue_size)
+        self._check_queue_size(queue_size, len(names))
         self.terrains: list[str] = names
         self.queue_size = int(queue_size)
         self.high_slip_detection = bool(high_slip_detection)
@@ -216,7 +233,11 @@ class TrafficabilityModel:
         self._hsd = [HSDState() for _ in names]
         self.skipped_: Counter = Counter()
         self.seq_ = 0  # number of journaled operations so far
+        #: Logs taken in (:class:`~asas_torch.traffic.persistence.LogRecord`), oldest first.
+        self.ingested_: list = []
         self._journal = None  # set by persistence when bound to a file
+        self._lock = None  # the file's writer lock while bound
+        self._file_journal = False  # the loaded file said it was bound to a journal
         self._stats: dict[str, np.ndarray] = {}
         self._dirty: set[int] = set()
         self._recompute(range(len(names)))
@@ -229,14 +250,23 @@ class TrafficabilityModel:
         return cls(config.terrains, config.queue_size, config.high_slip_detection, **opts)
 
     @staticmethod
-    def _check_queue_size(n: Any) -> None:
+    def _check_queue_size(n: Any, n_terrains: int = 1) -> None:
         if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 4:
             raise ValueError(f"queue_size: expected an integer >= 4, got {n!r}")
+        need = queue_bytes(int(n), n_terrains)
+        limit = memory_limit()
+        if need > limit:
+            raise ValueError(
+                f"queue_size: {int(n):,} would need {need:,} bytes ({need / 2**30:.1f} GiB) of queues for "
+                f"{n_terrains} terrain(s); the limit is half this machine's memory, {limit:,} bytes "
+                f"({limit / 2**30:.1f} GiB)"
+            )
 
     @staticmethod
     def _check_terrain_name(name: Any, names: Sequence[str]) -> None:
-        if not isinstance(name, str) or not name or any(c.isspace() for c in name) or ":" in name:
-            raise ValueError(f"terrain: expected a non-empty name without spaces or ':', got {name!r}")
+        from asas_torch.traffic.names import check_terrain_name
+
+        check_terrain_name(name)
         if name in names:
             raise ValueError(f"terrain: {name!r} already exists")
 
@@ -314,8 +344,11 @@ class TrafficabilityModel:
         slip: Any = None,
         sinkage: Any = None,
         roughness: Any = None,
+        source: Any = None,
     ) -> IngestReport:
-        """Add a batch of samples, vectorised, in order.
+        """Add a batch of samples, vectorised, in order, as one unit: when
+        bound to a file, the batch is journaled between ``begin`` and
+        ``commit`` lines, so a crash leaves all of it or none.
 
         Args:
             terrain: names (sequence/array; one name for the whole batch) or
@@ -324,6 +357,10 @@ class TrafficabilityModel:
                 pitch, slip`` and optionally ``sinkage, roughness``.
             pitch, slip, sinkage, roughness: ``(S,)`` numbers (tensors, arrays
                 or lists); sinkage and roughness default to 0.
+            source: optional :class:`~asas_torch.traffic.persistence.LogRecord`
+                of the log these rows came from; it is recorded (with the
+                stored count) in :attr:`ingested_` and the journal, so an
+                ingest can tell which rows a model already has.
 
         Returns:
             :class:`IngestReport` (stored count and skipped counts by reason).
@@ -374,10 +411,18 @@ class TrafficabilityModel:
         keep = ~(neg | high)
         t_idx, p, s, k, r = t_idx[keep], p[keep], s[keep], k[keep], r[keep]
         b = np.floor(p).astype(np.int64)
-        if t_idx.size:
+        if source is not None:
+            import dataclasses
+
+            source = dataclasses.replace(source, samples=int(t_idx.size))
+        if t_idx.size or source is not None:
             self._journal_write(
-                [("add", self.terrains[ti], pi, si, ki, ri) for ti, pi, si, ki, ri in zip(t_idx.tolist(), p.tolist(), s.tolist(), k.tolist(), r.tolist())]
+                [("add", self.terrains[ti], pi, si, ki, ri) for ti, pi, si, ki, ri in zip(t_idx.tolist(), p.tolist(), s.tolist(), k.tolist(), r.tolist())],
+                source=source,
+                batch=True,
             )
+        if source is not None:
+            self.ingested_.append(source)
         if self.high_slip_detection:
             for ti, bi, si, ki, ri in zip(t_idx.tolist(), b.tolist(), s.tolist(), k.tolist(), r.tolist()):
                 self._add_with_hsd(ti, bi, si, ki, ri)
@@ -515,7 +560,7 @@ class TrafficabilityModel:
 
     def set_queue_size(self, n: int) -> None:
         """Change N at run time; every queue keeps its newest samples."""
-        self._check_queue_size(n)
+        self._check_queue_size(n, len(self.terrains))
         self._journal_write([("set_queue_size", int(n))])
         self._set_queue_size(int(n))
 
@@ -793,54 +838,70 @@ class TrafficabilityModel:
         return model_from_text(model_to_text(self), "<copy>")
 
     # ------------------------------------------------------------ persistence
-    def _journal_write(self, ops: list[tuple]) -> None:
+    def _journal_write(self, ops: list[tuple], source: Any = None, batch: bool = False) -> None:
         if self._journal is not None:
-            self._journal.append(ops, self)
+            self._journal.append(ops, self, source=source, batch=batch)
         else:
-            self.seq_ += len(ops)
+            self.seq_ += len(ops) + (2 if batch or source is not None else 0)
 
-    def save(self, path: str | Path, bind: bool = True) -> Path:
+    def save(self, path: str | Path, bind: bool = True, lock_timeout: float | None = None) -> Path:
         """Write the model atomically to ``path`` (text, checksummed). With
         ``bind`` (default) later updates go to the journal ``path +
         '.journal'`` before they change the model, so nothing accepted is lost
         between saves; ``bind=False`` writes a snapshot and leaves any
-        current binding alone."""
+        current binding alone. Binding takes the file's writer lock
+        (``<path>.lock``, held until :meth:`close`; a second writer waits
+        ``lock_timeout`` seconds, then gets
+        :class:`~asas_torch.traffic.persistence.ModelLockedError`)."""
         from asas_torch.traffic.persistence import save_model
 
-        return save_model(self, path, bind=bind)
+        return save_model(self, path, bind=bind, lock_timeout=lock_timeout)
 
     @classmethod
-    def load(cls, path: str | Path, bind: bool = True) -> "TrafficabilityModel":
-        """Load ``path`` and replay its journal; refuse a damaged file with a
-        :class:`~asas_torch.traffic.persistence.ModelFileError`."""
+    def load(cls, path: str | Path, bind: bool = True, lock_timeout: float | None = None) -> "TrafficabilityModel":
+        """Load ``path`` and replay its journal's committed entries; refuse a
+        damaged file, a missing journal the file expects, or a journal that is
+        not a file with a :class:`~asas_torch.traffic.persistence.ModelFileError`.
+        ``bind`` takes the writer lock (see :meth:`save`)."""
         from asas_torch.traffic.persistence import load_model
 
-        return load_model(path, bind=bind)
+        return load_model(path, bind=bind, lock_timeout=lock_timeout)
 
     @classmethod
-    def open(cls, path: str | Path, **kwargs: Any) -> "TrafficabilityModel":
+    def open(cls, path: str | Path, lock_timeout: float | None = None, **kwargs: Any) -> "TrafficabilityModel":
         """Load ``path`` if it exists, else create a model with ``kwargs``,
-        save it there at once and bind it (so every sample is journaled)."""
-        p = Path(path)
-        if p.exists():
-            return cls.load(p)
-        journal = p.with_name(p.name + ".journal")
-        if journal.exists() and journal.stat().st_size > 0:
-            from asas_torch.traffic.persistence import ModelFileError
+        save it there at once and bind it (so every sample is journaled).
+        The writer lock is taken first, so two processes never both create."""
+        from asas_torch.traffic.persistence import ModelFileError, load_model, lock_model
 
-            raise ModelFileError(
-                f"{p}: model file is missing but its journal {journal.name} has entries; "
-                "refusing to start an empty model over them (restore the file, or remove the journal)"
-            )
-        model = cls(**kwargs)
-        model.save(p)
-        return model
+        p = Path(path)
+        lock = lock_model(p, lock_timeout)
+        try:
+            if p.exists():
+                return load_model(p, bind=True, lock=lock)
+            journal = p.with_name(p.name + ".journal")
+            if journal.exists() and (not journal.is_file() or journal.stat().st_size > 0):
+                raise ModelFileError(
+                    f"{p}: model file is missing but its journal {journal.name} has entries; "
+                    "refusing to start an empty model over them (restore the file, or remove the journal)"
+                )
+            model = cls(**kwargs)
+            model._lock = lock
+            model.save(p)
+            return model
+        except BaseException:
+            lock.release()
+            raise
 
     def close(self) -> None:
-        """Close the journal (the model stays usable, unbound)."""
+        """Close the journal and release the writer lock (the model stays
+        usable, unbound)."""
         if self._journal is not None:
             self._journal.close()
             self._journal = None
+        if self._lock is not None:
+            self._lock.release()
+            self._lock = None
 
     def __repr__(self) -> str:
         return (

@@ -12,6 +12,17 @@ journal entries newer than the file's ``seq``. So a crash at any moment, also
 in the middle of a save, loses nothing that was accepted. A damaged file is
 refused with :class:`ModelFileError` naming it; it is never replaced by an
 empty model.
+
+A batch (:meth:`~asas_torch.traffic.model.TrafficabilityModel.add_many`) is
+journaled as one unit: a ``begin`` line (with the identity of the log it
+came from, if any), its operations, and a ``commit`` line, written and
+fsynced together before the model changes. Loading applies only committed
+batches, so after a crash at any byte the model holds all of a batch or none
+of it. Logs taken are recorded (``ingested`` lines: SHA-256 and length of the
+bytes read, lines, samples), so ingesting the same log again never counts a
+sample twice. A writer holds ``<file>.lock`` (:mod:`filelock`) from open to
+close; a second writer waits ``lock_timeout`` seconds, then gets
+:class:`ModelLockedError`.
 """
 
 from __future__ import annotations
@@ -19,6 +30,7 @@ from __future__ import annotations
 import hashlib
 import os
 import zlib
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -26,24 +38,103 @@ import torch
 
 from asas_torch.traffic.queues import METRICS, N_BINS
 
-__all__ = ["ModelFileError", "MAGIC", "VERSION", "model_to_text", "model_from_text", "save_model", "load_model", "Journal"]
+__all__ = [
+    "ModelFileError",
+    "ModelLockedError",
+    "LogRecord",
+    "MAGIC",
+    "VERSION",
+    "LOCK_TIMEOUT",
+    "model_to_text",
+    "model_from_text",
+    "save_model",
+    "load_model",
+    "read_journal",
+    "Journal",
+    "lock_model",
+]
 
 MAGIC = "ASAS-TRAFFIC-MODEL"
-VERSION = 1
-JOURNAL_MAGIC = "ASAS-TRAFFIC-JOURNAL"
+#: 2: ``journal`` and ``ingested`` lines, batch framing in the journal.
+VERSION = 2
+READABLE_VERSIONS = (1, 2)
+#: Seconds a second writer waits for a model file's lock.
+LOCK_TIMEOUT = 30.0
 
 
 class ModelFileError(ValueError):
-    """A model or journal file is damaged, truncated or of another version."""
+    """A model or journal file is damaged, truncated, missing, of another
+    version, or not a file."""
+
+
+class ModelLockedError(ModelFileError):
+    """Another process holds the model file's lock (is writing it)."""
+
+
+@dataclass(frozen=True)
+class LogRecord:
+    """A drive log (or part of one) taken into a model.
+
+    ``sha256`` and ``nbytes`` identify the bytes read (a log that has grown
+    since starts with the same bytes); ``lines`` is the number of lines they
+    hold (rows up to that line were taken); ``samples`` how many were stored.
+    """
+
+    sha256: str
+    nbytes: int
+    lines: int
+    samples: int
+
+    def fields(self) -> list[str]:
+        return [self.sha256, str(self.nbytes), str(self.lines), str(self.samples)]
+
+    @classmethod
+    def parse(cls, parts: list[str], where: str) -> "LogRecord":
+        try:
+            sha, nbytes, lines, samples = parts
+            if len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha):
+                raise ValueError
+            return cls(sha, int(nbytes), int(lines), int(samples))
+        except ValueError:
+            raise ModelFileError(f"{where}: bad log record {' '.join(parts)!r}") from None
 
 
 def _journal_path(path: Path) -> Path:
     return path.with_name(path.name + ".journal")
 
 
+def _lock_path(path: Path) -> Path:
+    return path.with_name(path.name + ".lock")
+
+
+def lock_model(path, timeout: float | None = None):
+    """Take the writer's lock of model file ``path`` (``<path>.lock``).
+
+    Returns the held :class:`filelock.FileLock`; raises
+    :class:`ModelLockedError` naming the file after ``timeout`` seconds
+    (default :data:`LOCK_TIMEOUT`; 0: do not wait).
+    """
+    import filelock
+
+    path = Path(path)
+    timeout = LOCK_TIMEOUT if timeout is None else float(timeout)
+    if path.is_dir():
+        raise ModelFileError(f"{path}: is a folder, not a trafficability model file")
+    lock = filelock.FileLock(str(_lock_path(path)), timeout=timeout)
+    try:
+        lock.acquire()
+    except filelock.Timeout:
+        raise ModelLockedError(
+            f"{path}: another process is writing this model (lock {_lock_path(path).name} held; "
+            f"waited {timeout:g} s); try again when it has finished"
+        ) from None
+    return lock
+
+
 # ---------------------------------------------------------------- text form
-def model_to_text(model) -> str:
-    """The file text of ``model`` (checksum line included)."""
+def model_to_text(model, journal: bool = False) -> str:
+    """The file text of ``model`` (checksum line included); ``journal``: the
+    file is bound to a journal (loading then requires it)."""
     lines = [
         f"{MAGIC} {VERSION}",
         "# ASAS-torch trafficability model: one line per queue, oldest sample first;",
@@ -55,6 +146,9 @@ def model_to_text(model) -> str:
         lines.append(f"option {key} {model.options[key]!r}")
     lines.append("terrains " + " ".join(model.terrains))
     lines.append(f"seq {model.seq_}")
+    lines.append(f"journal {int(journal)}")
+    for rec in getattr(model, "ingested_", []):
+        lines.append("ingested " + " ".join(rec.fields()))
     for reason in sorted(model.skipped_):
         lines.append(f"skipped {reason.replace(' ', '_')} {model.skipped_[reason]}")
     q = model._queues
@@ -106,8 +200,11 @@ def model_from_text(text: str, source: str):
         version = int(first.split()[1])
     except (IndexError, ValueError):
         raise ModelFileError(f"{source}: bad header line {first!r}") from None
-    if version != VERSION:
-        raise ModelFileError(f"{source}: file version {version} is not supported (expected {VERSION})")
+    if version not in READABLE_VERSIONS:
+        raise ModelFileError(
+            f"{source}: file version {version} is not supported (this version reads "
+            f"{', '.join(map(str, READABLE_VERSIONS))})"
+        )
     cut = text.rfind("\nsha256 ")
     if cut < 0 or not text.endswith("\n"):
         raise ModelFileError(f"{source}: truncated or damaged (no checksum line at the end)")
@@ -119,6 +216,7 @@ def model_from_text(text: str, source: str):
     skipped: dict[str, int] = {}
     queues: dict[tuple[str, int], dict[str, list[float]]] = {}
     hsd: dict[str, dict] = {}
+    ingested: list[LogRecord] = []
     for lineno, line in enumerate(body.split("\n")[1:], start=2):
         if not line or line.startswith("#") or line == "end":
             continue
@@ -147,7 +245,9 @@ def model_from_text(text: str, source: str):
         elif key == "hsd_sample":
             p = rest.split(" ")
             hsd.setdefault(p[0], {"samples": []})["samples"].append((int(p[1]), float(p[2]), float(p[3]), float(p[4])))
-        elif key in ("queue_size", "high_slip_detection", "terrains", "seq"):
+        elif key == "ingested":
+            ingested.append(LogRecord.parse(rest.split(" "), where))
+        elif key in ("queue_size", "high_slip_detection", "terrains", "seq", "journal"):
             header[key] = rest
         else:
             raise ModelFileError(f"{where}: unknown line type {key!r}")
@@ -186,7 +286,12 @@ def model_from_text(text: str, source: str):
         model._hsd[t] = st
         for b, s, k, r in st.arrivals:
             model._push(model._hsd_queues, t, b, (s, k, r))
-    model.seq_ = int(header["seq"])
+    try:
+        model.seq_ = int(header["seq"])
+        model._file_journal = bool(int(header.get("journal", "0")))
+    except ValueError:
+        raise ModelFileError(f"{source}: bad 'seq' or 'journal' line") from None
+    model.ingested_ = ingested
     model.skipped_.update(skipped)
     model._recompute(range(len(model.terrains)))
     return model
@@ -204,15 +309,26 @@ def _encode_op(seq: int, op: tuple) -> str:
 
 
 class Journal:
-    """Append-only journal of accepted operations (one line each)."""
+    """Append-only journal of accepted operations (one line each; a batch
+    framed by ``begin`` and ``commit`` lines and written in one go)."""
 
     def __init__(self, path: Path, fsync: bool):
         self.path = Path(path)
         self.fsync = fsync
+        if self.path.exists() and not self.path.is_file():
+            raise ModelFileError(f"{self.path}: the journal is not a file (a folder?); refusing to use it")
         self._fh = open(self.path, "ab")
 
-    def append(self, ops: list[tuple], model) -> None:
+    def append(self, ops: list[tuple], model, source: "LogRecord | None" = None, batch: bool = False) -> None:
+        """Write ``ops`` (fsynced with ``fsync``) and advance ``model.seq_``.
+
+        With ``batch`` (or a ``source``), the ops are framed as one unit:
+        ``begin <n> <source fields or ->``, the ops, ``commit``.
+        """
         seq = model.seq_
+        if batch or source is not None:
+            src = source.fields() if source is not None else ["-"]
+            ops = [("begin", len(ops), *src), *ops, ("commit", len(ops))]
         data = "".join(_encode_op(seq + i + 1, op) for i, op in enumerate(ops)).encode()
         self._fh.write(data)
         self._fh.flush()
@@ -224,45 +340,118 @@ class Journal:
         self._fh.close()
 
 
+def _parse_line(line: str) -> tuple[int, str, list[str]] | None:
+    text, _, crc = line.rpartition(" ")
+    if not text or _crc(text) != crc:
+        return None
+    seq, kind, *args = text.split(" ")
+    try:
+        return int(seq), kind, args
+    except ValueError:
+        return None
+
+
 def read_journal(path: Path) -> tuple[list[tuple[int, str, list[str]]], int]:
     """Entries of a journal and the byte length of its complete lines.
 
     A last line without its newline (a write cut off by a crash) is ignored;
-    a complete line with a bad CRC is an error.
+    a complete line with a bad CRC, a last fragment that is a whole valid line
+    plus one byte (a damaged newline), or a path that is not a file is an
+    error. Sequence numbers must rise by one from line to line (two writers
+    at once, or a journal of another model, break that): an error too.
     """
     if not path.exists():
         return [], 0
+    if not path.is_file():
+        raise ModelFileError(f"{path}: the journal is not a file (a folder?); refusing to load")
     raw = path.read_bytes()
     good = raw.rfind(b"\n") + 1
+    tail = raw[good:]
+    if len(tail) > 1 and _parse_line(tail[:-1].decode(errors="replace")) is not None:
+        raise ModelFileError(f"{path}: the journal's last line is damaged (its newline is gone); refusing to load")
     entries = []
+    prev = None
     for lineno, line in enumerate(raw[:good].decode(errors="replace").split("\n")[:-1], start=1):
-        text, _, crc = line.rpartition(" ")
-        if not text or _crc(text) != crc:
+        parsed = _parse_line(line)
+        if parsed is None:
             raise ModelFileError(f"{path}:{lineno}: journal line is damaged (CRC mismatch); refusing to load")
-        seq, kind, *args = text.split(" ")
-        entries.append((int(seq), kind, args))
+        if prev is not None and parsed[0] != prev + 1:
+            what = "repeats an earlier one" if parsed[0] <= prev else "skips numbers"
+            raise ModelFileError(
+                f"{path}:{lineno}: journal sequence number {parsed[0]} after {prev} {what} "
+                "(two writers at once, or a journal of another model?); refusing to load"
+            )
+        prev = parsed[0]
+        entries.append(parsed)
     return entries, good
 
 
-def _replay(model, entries, source: Path) -> None:
-    for seq, kind, args in entries:
+def _apply(model, kind: str, args: list[str], source: Path) -> None:
+    if kind == "add":
+        model.add(args[0], float(args[1]), float(args[2]), float(args[3]), float(args[4]))
+    elif kind == "accept_hsd":
+        model.accept_hsd(args[0])
+    elif kind == "discard_hsd":
+        model.discard_hsd(args[0])
+    elif kind == "add_terrain":
+        model.add_terrain(args[0])
+    elif kind == "set_queue_size":
+        model.set_queue_size(int(args[0]))
+    else:
+        raise ModelFileError(f"{source}: unknown journal operation {kind!r}")
+
+
+def _replay(model, entries, source: Path) -> int:
+    """Apply the committed entries newer than the model's ``seq``; returns
+    the number of entries (from the start) that are committed, so a caller
+    can cut an uncommitted tail."""
+    from asas_torch.traffic.model import TrafficInputError
+
+    committed = 0
+    batch: list | None = None  # (begin args, [(kind, args)])
+    for i, (seq, kind, args) in enumerate(entries):
         if seq <= model.seq_:
+            committed = i + 1
             continue  # already in the model file (saved after it was journaled)
-        if seq != model.seq_ + 1:
-            raise ModelFileError(f"{source}: journal entry {seq} does not follow the model's {model.seq_}")
-        if kind == "add":
-            model.add(args[0], float(args[1]), float(args[2]), float(args[3]), float(args[4]))
-        elif kind == "accept_hsd":
-            model.accept_hsd(args[0])
-        elif kind == "discard_hsd":
-            model.discard_hsd(args[0])
-        elif kind == "add_terrain":
-            model.add_terrain(args[0])
-        elif kind == "set_queue_size":
-            model.set_queue_size(int(args[0]))
-        else:
-            raise ModelFileError(f"{source}: unknown journal operation {kind!r}")
+        expect = model.seq_ + 1 + (0 if batch is None else 1 + len(batch[1]))
+        if seq != expect:
+            raise ModelFileError(f"{source}: journal entry {seq} does not follow the model's {expect - 1}")
+        if kind == "begin":
+            if batch is not None:
+                raise ModelFileError(f"{source}: journal entry {seq}: a batch begins inside another batch")
+            batch = (args, [])
+            continue
+        if kind == "commit":
+            if batch is None:
+                raise ModelFileError(f"{source}: journal entry {seq}: commit without a batch")
+            begin, ops = batch
+            if int(begin[0]) != len(ops) or int(args[0]) != len(ops):
+                raise ModelFileError(f"{source}: journal entry {seq}: batch of {begin[0]} operations holds {len(ops)}")
+            try:
+                if ops and all(k == "add" for k, _ in ops):  # one vectorised add, as it was accepted
+                    cols = list(zip(*(a for _, a in ops)))
+                    model.add_many(list(cols[0]), *(np.array(c, dtype=np.float64) for c in cols[1:5]))
+                else:
+                    for k, a in ops:
+                        _apply(model, k, a, source)
+            except (TrafficInputError, ValueError, IndexError) as exc:
+                raise ModelFileError(f"{source}: journal batch ending at entry {seq} cannot be applied ({exc})") from None
+            if len(begin) == 5:
+                model.ingested_.append(LogRecord.parse(begin[1:], f"{source} entry {seq - len(ops) - 1}"))
+            model.seq_ = seq
+            batch = None
+            committed = i + 1
+            continue
+        if batch is not None:
+            batch[1].append((kind, args))
+            continue
+        try:
+            _apply(model, kind, args, source)
+        except (TrafficInputError, ValueError, IndexError) as exc:
+            raise ModelFileError(f"{source}: journal entry {seq} cannot be applied ({exc})") from None
         model.seq_ = seq
+        committed = i + 1
+    return committed
 
 
 # ---------------------------------------------------------------- save/load
@@ -279,12 +468,31 @@ def _fsync_dir(folder: Path) -> None:
         os.close(fd)
 
 
-def save_model(model, path, bind: bool = True) -> Path:
+def save_model(model, path, bind: bool = True, lock_timeout: float | None = None) -> Path:
     """Write ``model`` atomically to ``path`` and (``bind``) journal every
-    later update next to it; ``bind=False`` writes a snapshot only."""
+    later update next to it; ``bind=False`` writes a snapshot only.
+
+    Binding takes the file's writer lock (held until ``model.close()``);
+    :class:`ModelLockedError` after ``lock_timeout`` seconds."""
     path = Path(path)
+    if path.is_dir():
+        raise IsADirectoryError(f"{path}: is a folder; name the model file to write (e.g. {path / 'model.txt'})")
+    jpath = _journal_path(path)
+    bound_here = model._journal is not None and model._journal.path == jpath
+    if bind and not bound_here:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        held = model._lock
+        if held is None or Path(held.lock_file) != _lock_path(path):
+            lock = lock_model(path, lock_timeout)
+            model.close()  # the old binding and its lock
+            model._lock = lock
+        elif model._journal is not None:
+            model._journal.close()
+            model._journal = None
+    if bind and jpath.exists() and not jpath.is_file():
+        raise ModelFileError(f"{jpath}: the journal is not a file (a folder?); refusing to use it")
     path.parent.mkdir(parents=True, exist_ok=True)
-    data = model_to_text(model).encode()
+    data = model_to_text(model, journal=bind or bound_here).encode()
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     with open(tmp, "wb") as fh:
         fh.write(data)
@@ -297,9 +505,9 @@ def save_model(model, path, bind: bool = True) -> Path:
     # The file now holds every operation up to seq_; the journal restarts.
     # A crash before this truncation is harmless: the entries' seq numbers
     # are not above the file's, so loading skips them.
-    jpath = _journal_path(path)
     if model._journal is not None:
         model._journal.close()
+        model._journal = None
     with open(jpath, "wb") as fh:
         fh.flush()
         os.fsync(fh.fileno())
@@ -307,22 +515,48 @@ def save_model(model, path, bind: bool = True) -> Path:
     return path
 
 
-def load_model(path, bind: bool = True):
-    """Load ``path``, replay its journal, and (``bind``) keep journaling there."""
+def load_model(path, bind: bool = True, lock_timeout: float | None = None, lock=None):
+    """Load ``path``, replay its journal, and (``bind``) keep journaling there
+    (holding the file's writer lock, or the given held ``lock``, until
+    ``model.close()``)."""
     path = Path(path)
+    if path.exists() and not path.is_file():
+        raise ModelFileError(f"{path}: is not a file (a folder?); a trafficability model file was expected")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: trafficability model file not found")
+    if bind and lock is None:
+        lock = lock_model(path, lock_timeout)
+    elif not bind:
+        lock = None
     try:
-        text = path.read_bytes().decode()
-    except UnicodeDecodeError:
-        raise ModelFileError(f"{path}: not a text file (damaged?); refusing to load it") from None
-    model = model_from_text(text, str(path))
-    jpath = _journal_path(path)
-    entries, good = read_journal(jpath)
-    _replay(model, entries, jpath)
-    if bind:
-        if jpath.exists() and jpath.stat().st_size != good:
-            with open(jpath, "r+b") as fh:  # drop a cut-off last line before appending
-                fh.truncate(good)
-        model._journal = Journal(jpath, bool(model.options.get("journal_fsync", True)))
+        try:
+            text = path.read_bytes().decode()
+        except UnicodeDecodeError:
+            raise ModelFileError(f"{path}: not a text file (damaged?); refusing to load it") from None
+        model = model_from_text(text, str(path))
+        jpath = _journal_path(path)
+        if model._file_journal and not jpath.exists():
+            raise ModelFileError(
+                f"{path}: its journal {jpath.name} is missing; operations accepted since the last save would be "
+                f"lost. Restore the journal, or, to accept the loss, create an empty one (touch {jpath})"
+            )
+        entries, good = read_journal(jpath)
+        committed = _replay(model, entries, jpath)
+        if bind:
+            if committed < len(entries):  # an uncommitted batch at the end: never reported, dropped
+                raw = jpath.read_bytes()
+                good = 0
+                for _ in range(committed):
+                    good = raw.index(b"\n", good) + 1
+            if jpath.exists() and jpath.stat().st_size != good:
+                with open(jpath, "r+b") as fh:  # drop a cut-off tail before appending
+                    fh.truncate(good)
+                    fh.flush()
+                    os.fsync(fh.fileno())
+            model._journal = Journal(jpath, bool(model.options.get("journal_fsync", True)))
+            model._lock = lock
+            lock = None
+    finally:
+        if lock is not None:
+            lock.release()
     return model

@@ -82,6 +82,7 @@ __all__ = [
     "CSA_MAX_SLOPE",
     "sled_readings",
     "LAFARGE_SEED",
+    "simulator_curves",
 ]
 
 
@@ -282,3 +283,19 @@ def sled_readings(
     sim = simulate_samples("sand", pitch, rng, drawbar_ratio=drawbar_ratio)
     time = 314.0 + np.arange(n, dtype=np.float64)  # the first reading at 5:14
     return {"time": time, "terrain": np.full(n, "sand", dtype=object), "pitch": pitch, **sim}
+
+
+def simulator_curves(seed: int = 0, mechanics: dict | None = None, n_readings: int = 300) -> tuple[dict, dict]:
+    """What :func:`asas_torch.viz.traffic.plot_simulator_curves` draws: per
+    terrain the noise-free equilibrium slip on 0-45 degrees (``(slopes,
+    slip)``) and ``n_readings`` noisy readings at uniform slopes (``(pitch,
+    slip)``)."""
+    mech = mechanics or TERRAIN_MECHANICS
+    rng = np.random.default_rng(seed)
+    slopes = np.linspace(0, 45, 451)
+    curves, readings = {}, {}
+    for name, m in mech.items():
+        curves[name] = (slopes, equilibrium_slip(slopes, m))
+        pts = rng.uniform(0, 45, n_readings)
+        readings[name] = (pts, simulate_samples(name, pts, rng, mech)["slip"])
+    return curves, readings

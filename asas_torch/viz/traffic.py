@@ -115,21 +115,23 @@ def plot_thresholds(history: Sequence[dict], terrain: str, path: str | Path, tit
     return _save(plt, fig, path)
 
 
-def plot_simulator_curves(path: str | Path, seed: int = 0, mechanics: dict | None = None) -> Path:
-    """The simulator's slip vs slope per terrain: the noise-free equilibrium
-    slip (lines) and noisy readings (points)."""
-    from asas_torch.traffic.simulate import TERRAIN_MECHANICS, equilibrium_slip, simulate_samples
+def plot_simulator_curves(path: str | Path, curves: dict, readings: dict | None = None) -> Path:
+    """The simulator's slip vs slope per terrain: noise-free equilibrium slip
+    (lines) and noisy readings (points), as computed by
+    :func:`asas_torch.traffic.simulate.simulator_curves`.
 
+    Args:
+        curves: terrain -> ``(slopes_deg, slip)`` arrays (slip as a fraction).
+        readings: terrain -> ``(pitch_deg, slip)`` arrays, drawn as points.
+    """
     plt = _plt()
-    mech = mechanics or TERRAIN_MECHANICS
-    rng = np.random.default_rng(seed)
-    slopes = np.linspace(0, 45, 451)
     fig, ax = plt.subplots(figsize=(7, 4))
-    for k, (name, m) in enumerate(mech.items()):
+    for k, (name, (slopes, slip)) in enumerate(curves.items()):
         color = _rgb(class_color(name, k))
-        ax.plot(slopes, equilibrium_slip(slopes, m) * 100, color=color, lw=2, label=name)
-        pts = rng.uniform(0, 45, 300)
-        ax.scatter(pts, simulate_samples(name, pts, rng, mech)["slip"] * 100, s=4, color=color, alpha=0.4)
+        ax.plot(slopes, np.asarray(slip) * 100, color=color, lw=2, label=name)
+        if readings and name in readings:
+            pts, values = readings[name]
+            ax.scatter(pts, np.asarray(values) * 100, s=4, color=color, alpha=0.4)
     ax.axhline(20, color="0.4", ls=":", lw=1)
     ax.set_xlabel("slope (deg)")
     ax.set_ylabel("slip (%)")

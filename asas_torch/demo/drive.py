@@ -1,6 +1,10 @@
-"""``asas demo`` step of the pipeline: a simulated drive with the sled test
-(thesis 5.1), replayed exactly as ``asas drive`` replays a recorded one, and
-the mission-control report.
+"""The demo's synthetic drive: frames, slope sidecars, a drive log and
+approvals, replayed by the last demo step exactly as ``asas drive`` replays
+a recorded one.
+
+It lives here, not beside :mod:`asas_torch.data.synthetic`, because it
+writes the pipeline's drive-log format and takes its slips from the traffic
+simulator: the data layer imports neither (pyproject.toml, import-linter).
 
 The drive (synthetic, like the rest of the embedded default): camera frames
 of sand | gravel scenes (the left half sand, the right half gravel), each
@@ -17,15 +21,13 @@ M2H to 6, and the next frames' big cells on sand turn medium, then high.
 
 from __future__ import annotations
 
-import copy
 import csv
 import math
-import time
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["make_drive", "drive_and_report"]
+__all__ = ["make_drive"]
 
 
 def _plane_depth(h: int, w: int, focal: float, tilt: float, rise_deg: float, cam_height: float = 1.2) -> np.ndarray:
@@ -95,38 +97,3 @@ def make_drive(out_dir: str | Path, config, seed: int = 0, n_frames: int = 6, si
         for c in (0, 1, n_cols - 1):
             w.writerow(["frame_000", near, c, ""])
     return images, log, approvals
-
-
-def drive_and_report(ctx) -> None:
-    """Last demo step: the simulated sled drive and the mission-control report.
-
-    Uses the library of the classify step (``ctx.results["library"]``, an
-    object or a path) when there is one, else builds one from the embedded
-    synthetic default. The trafficability model starts from the simulated
-    Lafarge prior (not the traffic step's model, which has already learned
-    the sled) so the report shows the thresholds moving. Stores
-    ``drive_report`` (Path) and ``drive_model`` in ``ctx.results``.
-    """
-    from asas_torch.pipeline.replay import default_model, run_drive
-
-    t0 = time.perf_counter()
-    cfg = ctx.config
-    n_frames = 4 if ctx.quick else 6
-    drive_dir = ctx.out / "drive"
-    images, log, approvals = make_drive(drive_dir / "input", cfg, seed=ctx.seed, n_frames=n_frames)
-    library = ctx.results.get("library") or ctx.results.get("library_path")
-    if library is not None and not isinstance(library, (str, Path)):
-        library = copy.deepcopy(library)  # approvals add cells: leave the classify step's library as it was
-    model = default_model(cfg)
-    before = model.thresholds("sand") if "sand" in model.terrains else (None, None)
-    files = run_drive(images, log, drive_dir, cfg, library=library, model=model, approvals=approvals,
-                      title="ASAS mission control: simulated sled drive (synthetic)")
-    after = model.thresholds("sand") if "sand" in model.terrains else (None, None)
-    lr = files.result.learner
-    ctx.results["drive_report"] = files.report
-    ctx.results["drive_model"] = model
-    print(
-        f"  drive: {n_frames} frames, {len(lr.joined)} samples learned, {lr.approved} cells approved; "
-        f"sand L2M {before[0]} -> {after[0]}, M2H {before[1]} -> {after[1]} ({time.perf_counter() - t0:.1f}s)"
-    )
-    print(f"  mission-control report: {files.report.resolve()}")
