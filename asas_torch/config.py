@@ -193,6 +193,10 @@ class PipelineConfig:
     #: A drive-log row given by position joins the nearest place seen within
     #: this distance (metres); farther is "never seen".
     position_tolerance: float = 0.5
+    #: Risk under uncertainty (docs/pipeline.md): with class probabilities,
+    #: a cell or big cell is "high" when the probability that its risk is
+    #: high, over the terrains it may be, exceeds this level.
+    high_risk_probability: float = 0.5
 
 
 @dataclass
@@ -383,6 +387,7 @@ _VALUE_RULES: dict[tuple[str, str], tuple[Any, str]] = {
     ("pipeline", "camera_focal_px"): (_positive, "a positive number of pixels"),
     ("pipeline", "camera_tilt_deg"): (lambda v: -90.0 < v < 90.0, "an angle in (-90, 90) degrees"),
     ("pipeline", "position_tolerance"): (_non_negative, "a distance >= 0"),
+    ("pipeline", "high_risk_probability"): (_fraction, "a fraction in [0, 1]"),
     ("read", "stretch_percentiles"): (
         lambda v: len(v) == 2 and 0.0 <= v[0] < v[1] <= 100.0,
         "two increasing percentiles in [0, 100]",

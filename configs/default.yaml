@@ -60,6 +60,8 @@ pipeline:
   camera_focal_px: 600.0
   camera_tilt_deg: 30.0
   position_tolerance: 0.5
+  # with class probabilities, "high" when P(risk is high) exceeds this
+  high_risk_probability: 0.5
 read:
   # PDS products -> [0, 1]: auto (measured rule per product kind), stretch, bits
   pds_scaling: auto

@@ -12,10 +12,18 @@ the winner of the previous ones):
 3. IT rules (which class pairs, fixed 0.56 vs adaptive loo / youden);
 4. SVM kernel x C.
 
-Writes ``OUT/sweep_defaults.md`` and ``OUT/sweep_defaults.json``.
+With ``--group-by sol-range`` the same sweeps run on leave-sol-range-out
+cross-validation (``--folds`` contiguous sol ranges of about equal cell
+counts; :func:`asas_torch.classify.selection.sol_range_folds`), the split
+that looks like use (a library from some sols, archives of others), and
+also report the train-on-earlier / test-on-later sol split (cut chosen for
+a 30 % test share) beside it.
+
+Writes ``OUT/sweep_defaults.md`` / ``.json`` (panorama grouping, the
+default) or ``OUT/sweep_defaults_sol_range.md`` / ``.json``.
 
 Usage:
-    python scripts/sweep_defaults.py [--data ../shared/data/mars] [--out docs/results]
+    python scripts/sweep_defaults.py [--data ../shared/data/mars] [--out docs/results] [--group-by scene|sol-range]
 """
 
 from __future__ import annotations
@@ -43,7 +51,11 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "docs" / "results"))
     ap.add_argument("--folds", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--group-by", default="scene", choices=["scene", "sol-range"],
+                    help="fold grouping: panoramas (the original table) or contiguous sol ranges")
     args = ap.parse_args(argv)
+    by_sol = args.group_by == "sol-range"
+    stem = "sweep_defaults_sol_range" if by_sol else "sweep_defaults"
 
     from asas_torch.classify.evaluate import REQUIRED_METHODS, cross_validate
     from asas_torch.data.cells import load_cell_folder
@@ -56,15 +68,28 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results: dict = {"data": "../shared/data/mars/cells", "classes": CLASSES, "folds": args.folds,
+                     "group_by": args.group_by,
                      "seed": args.seed, "n_cells": len(cells), "counts": cells.counts(),
                      "n_scenes": len(set(cells.groups))}
-    md = [f"# Defaults chosen by grouped cross-validation on the Mars cells", "",
+    if by_sol:
+        from asas_torch.classify.selection import sol_range_folds
+
+        _, ranges = sol_range_folds(cells.sols, args.folds)
+        results["sol_ranges"] = ranges
+        grouping = (f"{args.folds}-fold leave-sol-range-out cross-validation (test ranges "
+                    + ", ".join(f"sols {a}-{b}" for a, b in ranges) + ")")
+        cmd = "python scripts/sweep_defaults.py --group-by sol-range"
+        title = "# Defaults chosen by leave-sol-range-out cross-validation on the Mars cells"
+    else:
+        grouping = f"{args.folds}-fold cross-validation grouped by scene (seed {args.seed})"
+        cmd = "python scripts/sweep_defaults.py"
+        title = "# Defaults chosen by grouped cross-validation on the Mars cells"
+    md = [title, "",
           f"{len(cells)} cells ({', '.join(f'{c} {n}' for c, n in cells.counts().items())}) from "
-          f"{results['n_scenes']} panoramas; {args.folds}-fold cross-validation grouped by scene "
-          f"(seed {args.seed}); pooled per-class average accuracy (%), minimum in brackets. "
-          f"Command: `python scripts/sweep_defaults.py`.", ""]
+          f"{results['n_scenes']} panoramas; {grouping}; pooled per-class average accuracy (%), "
+          f"minimum in brackets. Command: `{cmd}`.", ""]
     t_start = time.perf_counter()
-    kw = dict(folds=args.folds, seed=args.seed)
+    kw = dict(folds=args.folds, seed=args.seed, group_by=args.group_by)
 
     # 1. normalisations
     md += ["## 1. Intensity normalisation x HOG histogram normalisation (k = 25, IT gravel->bedrock)", "",
@@ -159,8 +184,23 @@ def main(argv=None) -> int:
                          "it_rules": best_rules, "svm_kernel": best_svm[0], "svm_C": best_svm[1]}
     results["seconds"] = time.perf_counter() - t_start
     md += [f"Total time {results['seconds'] / 60:.1f} min on a shared 2-core machine."]
-    (out / "sweep_defaults.md").write_text("\n".join(md) + "\n")
-    (out / "sweep_defaults.json").write_text(json.dumps(results, indent=2, default=str))
+    if by_sol:
+        # The chosen defaults, also on the one train-earlier / test-later split.
+        m = cross_validate(cells, hog, CLASSES, k=best_k, it_rules=rule_sets[best_rules],
+                           intensity_normalization=inorm, svm_kernel=best_svm[0], svm_C=best_svm[1],
+                           split="sol", seed=args.seed)
+        p = m["protocol"]
+        results["sol_split"] = {"protocol": p, **{k: (v["average"], v["minimum"]) for k, v in m["methods"].items()}}
+        md += ["## 5. The chosen defaults on the sol split", "",
+               f"Train sols {p['train_sols'][0]}-{p['train_sols'][1]} "
+               f"({', '.join(f'{c} {n}' for c, n in p['train_counts'].items())}), test sols "
+               f"{p['test_sols'][0]}-{p['test_sols'][1]} "
+               f"({', '.join(f'{c} {n}' for c, n in p['test_counts'].items())}); cut at sol {p['cut']}.", "",
+               "| " + " | ".join(REQUIRED_METHODS) + " |", "|" + "---|" * len(REQUIRED_METHODS),
+               "| " + " | ".join(f"{pct(m['methods'][k]['average'])} ({pct(m['methods'][k]['minimum'])})"
+                                 for k in REQUIRED_METHODS) + " |", ""]
+    (out / f"{stem}.md").write_text("\n".join(md) + "\n")
+    (out / f"{stem}.json").write_text(json.dumps(results, indent=2, default=str))
     print(json.dumps(results["chosen"]))
     return 0
 

@@ -48,7 +48,6 @@ VARIANTS = {
     "flip+rot90": ("flip", "rot90"),
     "flip+rot90+photometric": ("flip", "rot90", "photometric"),
     "flip+rot90+photometric+noise+blur": ("flip", "rot90", "photometric", "noise", "blur"),
-    "flip+rot90+photometric+scale": ("flip", "rot90", "photometric", "scale"),
     "all": ("flip", "rot90", "photometric", "noise", "blur", "scale"),
 }
 

@@ -1,12 +1,20 @@
 """The CNN baseline: learns a separable texture problem, follows the
-estimator API, counts its FLOPs, rejects bad input."""
+estimator API, counts its FLOPs, rejects bad input; its augmentation, seeded
+determinism, checksummed checkpoint and ``asas classify --model``."""
+
+import json
+import shutil
 
 import pytest
 import torch
 
 pytest.importorskip("lightning")
+pytest.importorskip("kornia")
 
-from asas_torch.classify.cnn import CNNClassifier, TerrainCNN  # noqa: E402
+from asas_torch.classify.cnn import (AUGMENTATIONS, CheckpointError, CNNClassifier, TerrainCNN,  # noqa: E402
+                                     build_augmentation, exact_rotation90)
+
+CLASSES = ["sand", "bedrock", "gravel"]
 
 
 def _stripes_vs_noise(n: int, seed: int):
@@ -41,10 +49,16 @@ def test_seed_makes_training_reproducible():
 
 def test_flops_match_hand_count():
     clf = CNNClassifier(epochs=1, width=4).fit(*_stripes_vs_noise(8, seed=0))
-    # 2 * MACs of the three 3x3 convs (50x50, 25x25, 12x12) and the head.
-    convs = 2 * 9 * (1 * 4 * 50 * 50 + 4 * 8 * 25 * 25 + 8 * 16 * 12 * 12)
-    head = 2 * 16 * 2
-    assert clf.flops_per_cell(50) == convs + head
+    # 2 * MACs: the 3x3 stem at 50x50, then three basic blocks (two 3x3
+    # convs, the first with stride 2) at 25x25, 13x13 and 7x7, each with a
+    # 1x1 stride-2 projection shortcut, and the head. (The residual net
+    # replaced the plain three-conv net, so the hand count changed with it.)
+    stem = 9 * 1 * 4 * 50 * 50
+    b1 = 2 * 9 * 4 * 4 * 25 * 25 + 4 * 4 * 25 * 25
+    b2 = 9 * 4 * 8 * 13 * 13 + 9 * 8 * 8 * 13 * 13 + 4 * 8 * 13 * 13
+    b3 = 9 * 8 * 16 * 7 * 7 + 9 * 16 * 16 * 7 * 7 + 8 * 16 * 7 * 7
+    head = 16 * 2
+    assert clf.flops_per_cell(50) == 2 * (stem + b1 + b2 + b3 + head)
 
 
 def test_bad_input():
@@ -63,3 +77,225 @@ def test_module_shapes():
     net = TerrainCNN(3)
     assert net(torch.rand(5, 1, 50, 50)).shape == (5, 3)
     assert net(torch.rand(2, 1, 100, 100)).shape == (2, 3)
+    # Sized for 50x50 cells: a few hundred KB of weights, far under 5 MB.
+    assert 50_000 < sum(p.numel() for p in net.parameters()) < 150_000
+
+
+# ------------------------------------------------------------------ epochs
+
+
+@pytest.mark.parametrize("epochs", [0, -3, 1.5, True])
+def test_epochs_below_one_are_refused(epochs):
+    with pytest.raises(ValueError, match=r"epochs must be an integer >= 1"):
+        CNNClassifier(epochs=epochs).fit(*_stripes_vs_noise(4, seed=0))
+
+
+def test_cli_refuses_cnn_epochs_below_one(synthetic_cells_dir, tmp_path, capsys):
+    from asas_torch.cli import main
+
+    for bad in ("0", "-2"):
+        with pytest.raises(SystemExit) as e:
+            main(["eval", "--train", str(synthetic_cells_dir), "--methods", "cnn", "--cnn-epochs", bad,
+                  "--out", str(tmp_path / "e")])
+        assert e.value.code == 2
+        assert f"--cnn-epochs must be an integer >= 1, got {bad}" in capsys.readouterr().err
+    assert not (tmp_path / "e").exists()
+
+
+# ------------------------------------------------------------ augmentation
+
+
+def test_augmentation_keeps_shape_and_range():
+    x = torch.rand(32, 1, 50, 50)
+    for names in [(), ("flip",), ("rot90",), ("photometric",), ("noise",), ("blur",), ("scale",), AUGMENTATIONS]:
+        torch.manual_seed(0)
+        y = build_augmentation(names)(x)
+        assert y.shape == x.shape and y.dtype == x.dtype, names
+        assert float(y.min()) >= 0.0 and float(y.max()) <= 1.0, names
+    torch.manual_seed(1)
+    a = build_augmentation(AUGMENTATIONS)(x)
+    torch.manual_seed(1)
+    b = build_augmentation(AUGMENTATIONS)(x)
+    assert torch.equal(a, b) and not torch.equal(a, x)  # seeded draws repeat
+    with pytest.raises(ValueError, match="'mixup' not allowed; expected a subset of flip, rot90"):
+        build_augmentation(["flip", "mixup"])
+
+
+def test_rotation90_is_exact_and_uses_every_turn():
+    torch.manual_seed(0)
+    x = torch.rand(200, 1, 50, 50)
+    y = exact_rotation90()(x)
+    turns = []
+    for i in range(len(x)):
+        match = [k for k in range(4) if torch.equal(y[i], torch.rot90(x[i], k, dims=(1, 2)))]
+        assert len(match) == 1, i  # bit-exact: pixels moved, never resampled
+        turns.append(match[0])
+    counts = torch.bincount(torch.tensor(turns), minlength=4)
+    assert (counts > 25).all(), counts  # about 50 each
+
+
+def test_flips_and_rotations_only_move_pixels():
+    torch.manual_seed(0)
+    x = torch.rand(16, 1, 50, 50)
+    y = build_augmentation(("flip", "rot90"))(x)
+    assert torch.equal(y.flatten(1).sort(1).values, x.flatten(1).sort(1).values)
+
+
+# -------------------------------------------------- fit / predict on cells
+
+
+@pytest.fixture(scope="module")
+def synthetic(synthetic_cells_dir):
+    from asas_torch.data.cells import load_cell_folder
+
+    return load_cell_folder(synthetic_cells_dir, classes=CLASSES)
+
+
+@pytest.fixture(scope="module")
+def fitted(synthetic):
+    return CNNClassifier(epochs=3, seed=5).fit(synthetic.cells, synthetic.labels, 3, groups=synthetic.groups,
+                                               classes=synthetic.classes)
+
+
+def test_fit_predict_shapes_on_synthetic_cells(fitted, synthetic):
+    n = len(synthetic)
+    proba = fitted.predict_proba(synthetic.cells)
+    assert proba.shape == (n, 3) and proba.dtype == torch.float32
+    torch.testing.assert_close(proba.sum(1), torch.ones(n))
+    pred = fitted.predict(synthetic.cells)
+    assert pred.shape == (n,) and pred.dtype == torch.int64 and torch.equal(pred, proba.argmax(1))
+    labels, conf = fitted.predict_with_confidence(synthetic.cells)
+    assert torch.equal(labels, pred) and torch.equal(conf, proba.max(1).values)
+    assert fitted.predict_proba(synthetic.cells[:0]).shape == (0, 3)
+    # The validation split holds whole scenes out of training.
+    assert 0 < fitted.n_val_ < n and 0 <= fitted.best_epoch_ < 3 and fitted.val_score_ is not None
+    assert fitted.classes == CLASSES
+
+
+def test_seeded_fit_is_deterministic(fitted, synthetic):
+    again = CNNClassifier(epochs=3, seed=5).fit(synthetic.cells, synthetic.labels, 3, groups=synthetic.groups,
+                                                classes=synthetic.classes)
+    assert torch.equal(again.predict_proba(synthetic.cells), fitted.predict_proba(synthetic.cells))
+    other = CNNClassifier(epochs=3, seed=6).fit(synthetic.cells, synthetic.labels, 3, groups=synthetic.groups)
+    assert not torch.equal(other.predict_proba(synthetic.cells), fitted.predict_proba(synthetic.cells))
+
+
+def test_tensorboard_curves(synthetic, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    CNNClassifier(epochs=2, seed=0, log_dir=str(tmp_path / "tb")).fit(synthetic.cells, synthetic.labels, 3,
+                                                                      groups=synthetic.groups)
+    events = list((tmp_path / "tb").rglob("events.out.tfevents*"))
+    assert events
+    acc = EventAccumulator(str(events[0].parent))
+    acc.Reload()
+    tags = set(acc.Tags()["scalars"])
+    assert {"train/loss", "val/loss", "val/balanced_accuracy", "lr"} <= tags
+    assert len(acc.Scalars("val/loss")) == 2
+
+
+# -------------------------------------------------------------- checkpoint
+
+
+def test_checkpoint_round_trip(fitted, synthetic, tmp_path):
+    path = fitted.save(tmp_path / "cnn.ckpt", provenance={"cells": "synthetic"})
+    loaded = CNNClassifier.load(path)
+    assert torch.equal(loaded.predict_proba(synthetic.cells), fitted.predict_proba(synthetic.cells))
+    assert loaded.classes == fitted.classes and loaded.cell_size_ == 50
+    assert loaded.flops_per_cell() == fitted.flops_per_cell()
+    assert loaded.provenance_ == {"cells": "synthetic"} and loaded.epochs == 3 and loaded.seed == 5
+    assert path.stat().st_size < 1_000_000
+    # Still an ordinary weights-only torch file.
+    assert torch.load(path, weights_only=True)["format"] == "asas-terrain-cnn"
+
+
+def test_checkpoint_with_a_flipped_byte_is_refused(fitted, tmp_path):
+    path = fitted.save(tmp_path / "cnn.ckpt")
+    data = path.read_bytes()
+    for where in (100, len(data) // 2, len(data) - 10):
+        bad = bytearray(data)
+        bad[where] ^= 0x01
+        damaged = tmp_path / f"damaged_{where}.ckpt"
+        damaged.write_bytes(bytes(bad))
+        with pytest.raises(ValueError, match=f"damaged_{where}.ckpt"):
+            CNNClassifier.load(damaged)
+
+
+def test_load_refuses_other_files(tmp_path):
+    from asas_torch.checkpoint_io import save_checked
+
+    with pytest.raises(CheckpointError, match="not found"):
+        CNNClassifier.load(tmp_path / "missing.ckpt")
+    save_checked({"format": "asas-terrain-library"}, tmp_path / "lib.pt")
+    with pytest.raises(CheckpointError, match="not a CNN checkpoint"):
+        CNNClassifier.load(tmp_path / "lib.pt")
+    torch.save({"format": "asas-terrain-cnn"}, tmp_path / "unchecked.ckpt")
+    with pytest.raises(CheckpointError, match="no checksum"):
+        CNNClassifier.load(tmp_path / "unchecked.ckpt")
+
+
+def test_preprocessing_must_match_the_training_cells(fitted):
+    from asas_torch.config import PreprocessConfig
+
+    fitted.check_preprocess(PreprocessConfig())
+    with pytest.raises(CheckpointError, match=r"cell_size 100 \(trained on 50\)"):
+        fitted.check_preprocess(PreprocessConfig(cell_size=100))
+
+
+# --------------------------------------------------- asas classify --model
+
+
+@pytest.fixture(scope="module")
+def archive(tmp_path_factory):
+    """Two 300x300 synthetic scenes (3 x 6 cells each below the far field)."""
+    from asas_torch.data.synthetic import make_synthetic_archive
+
+    root = tmp_path_factory.mktemp("cnn_archive")
+    imgs = root / "images"
+    imgs.mkdir()
+    for img, _ in make_synthetic_archive(root / "src", 2, seed=3, size=(300, 300)):
+        shutil.copyfile(img, imgs / img.name)
+    return imgs
+
+
+def test_classify_with_model_end_to_end(fitted, archive, tmp_path):
+    from asas_torch.archive import classify_products
+    from asas_torch.archive.engine import ArchiveSettings, Engine
+    from asas_torch.archive.writers import read_cells
+    from asas_torch.cli import main
+    from asas_torch.config import PreprocessConfig
+    from asas_torch.data import preprocess_image, read_image
+
+    ckpt = fitted.save(tmp_path / "cnn.ckpt")
+    out = tmp_path / "cls"
+    assert main(["classify", str(archive), "--model", str(ckpt), "--out", str(out), "--workers", "0"]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    assert (s["images"], s["cells"]) == (2, 36)
+    rows = read_cells(out).to_pandas()
+    assert len(rows) == 36 and set(rows["label"]) <= set(CLASSES)
+    assert ((rows["confidence"] > 1 / 3 - 1e-6) & (rows["confidence"] <= 1)).all()
+    assert len(list((out / "overlays").glob("*.png"))) == 2
+    # The labels are the CNN's own on the same preprocessed cells.
+    engine = Engine(ArchiveSettings(library=CNNClassifier.load(ckpt), out_dir=str(out), overlays=False))
+    assert engine.model is not None and engine.descriptor is None and engine.classifier is None
+    images, _, _ = classify_products(sorted(str(p) for p in archive.iterdir()), engine)
+    for im in images:
+        cells = preprocess_image(read_image(im["path"]), PreprocessConfig(), fitted.reference_mean).cells
+        want = fitted.predict(cells).numpy()
+        assert (im["labels"] == want).all()
+        got = rows[rows["path"].str.endswith(im["path"].split("/")[-1])].sort_values(["row", "col"])
+        assert list(got["label"]) == [CLASSES[i] for i in want]
+
+
+def test_classify_model_errors_are_named(fitted, archive, tmp_path, capsys):
+    from asas_torch.cli import main
+
+    ckpt = fitted.save(tmp_path / "cnn.ckpt")
+    assert main(["classify", str(archive), "--model", str(ckpt), "--library", "checkpoints/hog.pt",
+                 "--out", str(tmp_path / "o")]) == 2
+    assert "give --library or --model, not both" in capsys.readouterr().err
+    bad = bytearray(ckpt.read_bytes())
+    bad[len(bad) // 3] ^= 0x10
+    (tmp_path / "bad.ckpt").write_bytes(bytes(bad))
+    assert main(["classify", str(archive), "--model", str(tmp_path / "bad.ckpt"), "--out", str(tmp_path / "o")]) == 2
+    assert "bad.ckpt" in capsys.readouterr().err

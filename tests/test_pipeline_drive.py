@@ -19,7 +19,8 @@ from asas_torch.pipeline.drive import (
     replay_drive,
     write_drive_log,
 )
-from asas_torch.pipeline.step import FunctionClassifier, RoverStep
+from asas_torch.pipeline.adapters import FunctionClassifier
+from asas_torch.pipeline.step import RoverStep
 from asas_torch.traffic import TrafficabilityModel
 from asas_torch.traffic.simulate import lafarge_log, simulate_samples
 

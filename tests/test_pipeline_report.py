@@ -16,7 +16,8 @@ from asas_torch.config import Config
 from asas_torch.data.synthetic import generate_split_scene
 from asas_torch.pipeline.drive import DriveLearner, DriveRow, Frame, replay_drive
 from asas_torch.pipeline.report import MissionReport
-from asas_torch.pipeline.step import FunctionClassifier, RoverStep
+from asas_torch.pipeline.adapters import FunctionClassifier
+from asas_torch.pipeline.step import RoverStep
 from asas_torch.traffic.sled import lafarge_prior
 
 CLASSES = ["sand", "bedrock", "gravel"]

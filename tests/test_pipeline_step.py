@@ -8,7 +8,9 @@ import torch
 from asas_torch.config import Config
 from asas_torch.data.synthetic import generate_split_scene
 from asas_torch.pipeline.slope import SlopeInputError
-from asas_torch.pipeline.step import FunctionClassifier, RoverStep, as_classifier, compose_risk_map, predict_risk, run_step
+from asas_torch.pipeline.adapters import FunctionClassifier, as_classifier
+from asas_torch.pipeline.risk import compose_risk_map, predict_risk
+from asas_torch.pipeline.step import RoverStep, run_step
 from _libraries import small_library
 
 CLASSES = ["sand", "bedrock", "gravel"]
@@ -151,7 +153,7 @@ def test_compose_cell_unknown_threshold():
 
 
 def test_real_library_classifies_the_split_scene(scene):
-    from asas_torch.pipeline.step import LibraryClassifier
+    from asas_torch.pipeline.adapters import LibraryClassifier
     from asas_torch.traffic import TrafficabilityModel
 
     cfg = Config()
@@ -174,7 +176,7 @@ def test_real_library_classifies_the_split_scene(scene):
 
 
 def test_library_classifier_add_grows_the_fifo_library(scene):
-    from asas_torch.pipeline.step import LibraryClassifier
+    from asas_torch.pipeline.adapters import LibraryClassifier
 
     cfg = Config()
     cfg.classifier.k = 5
@@ -188,3 +190,68 @@ def test_library_classifier_add_grows_the_fifo_library(scene):
     assert lib.order[lib.labels == 1].min().item() == oldest_bedrock + 2  # the two oldest were evicted
     expected = LibraryClassifier(lib, cfg).describe(res.cells.cells[:2])
     torch.testing.assert_close(lib.descriptors[-2:], expected)
+
+
+class TableModel:
+    """Risk factor and level per terrain, whatever the slope (hand-checkable)."""
+
+    terrains = ("sand", "gravel")
+    table = {"sand": (0.8, 2), "gravel": (0.0, 0)}  # sand high (RF 0.8), gravel low (RF 0)
+
+    def predict_many(self, terrains, slopes):
+        rf = [self.table[t][0] for t in terrains]
+        return {"risk_factor": torch.tensor(rf, dtype=torch.float64),
+                "expected_slip": torch.zeros(len(rf), dtype=torch.float64),
+                "risk_level": torch.tensor([self.table[t][1] for t in terrains])}
+
+
+def test_uncertain_risk_equals_the_hand_computed_values():
+    from asas_torch.pipeline.risk import uncertain_risk
+
+    # columns: sand, bedrock (the model does not know it: counts as RF 1, high), gravel
+    p = np.array([[0.7, 0.0, 0.3], [0.1, 0.0, 0.9], [0.2, 0.5, 0.3], [0.0, 0.0, 1.0]])
+    out = uncertain_risk(TableModel(), p, CLASSES, [5.0, 5.0, 5.0, np.nan])
+    np.testing.assert_allclose(out["expected_risk_factor"][:3], [0.7 * 0.8, 0.1 * 0.8, 0.2 * 0.8 + 0.5 * 1.0])
+    np.testing.assert_allclose(out["p_high"][:3], [0.7, 0.1, 0.7])
+    assert np.isnan(out["expected_risk_factor"][3]) and np.isnan(out["p_high"][3])  # no slope, no risk
+    with pytest.raises(ValueError, match="expected \\(4, 3\\)"):
+        uncertain_risk(TableModel(), p[:, :2], CLASSES, [5.0] * 4)
+
+
+def test_big_cell_high_by_uncertainty_on_a_small_grid():
+    """A 3x3 big grid over 3x3 sub-cells: every sub-cell is most likely
+    gravel (low risk), but the centre's sub-cell is 45 % sand: at a level of
+    0.4 that big cell is high, by uncertainty; at 0.5 it stays low."""
+    from asas_torch.config import PipelineConfig
+
+    labels = np.full((3, 3), 2)
+    conf = np.full((3, 3), 0.9)
+    slopes = np.full((3, 3), 10.0)
+    prob = np.zeros((3, 3, 3))
+    prob[..., 2] = 1.0
+    prob[1, 1] = [0.45, 0.0, 0.55]
+    for level, expect in ((0.4, True), (0.5, False)):
+        cfg = PipelineConfig(big_grid=3, high_risk_probability=level)
+        risk = compose_risk_map(labels, conf, slopes, CLASSES, TableModel(), cfg, probabilities=prob)
+        assert risk.p_high[1, 1] == pytest.approx(0.45) and risk.expected_risk_factor[1, 1] == pytest.approx(0.36)
+        assert risk.big_p_high[1, 1] == pytest.approx(0.45) and risk.big_p_high[0, 0] == 0.0
+        assert bool(risk.big_high_by_uncertainty[1, 1]) is expect
+        assert risk.big_risk_level[1, 1] == ("high" if expect else "low")
+        assert (risk.big_risk_level.ravel()[[0, 1, 2, 3, 5, 6, 7, 8]] == "low").all()
+        assert risk.big_records()[4]["high_by_uncertainty"] is expect
+
+
+def test_library_classifier_probabilities_reach_the_risk_map(scene):
+    from asas_torch.config import Config
+    from asas_torch.pipeline.adapters import LibraryClassifier
+
+    image, smap = scene
+    lib = small_library(Config())
+    result = RoverStep(LibraryClassifier(lib, Config()), HandModel(), Config())(image, slope_map=smap)
+    risk = result.risk
+    assert risk.p_high is not None and risk.p_high.shape == risk.labels.shape
+    assert np.nanmin(risk.p_high) >= 0.0 and np.nanmax(risk.p_high) <= 1.0 + 1e-9
+    # where a sub-cell is certainly of one terrain, P(high) is that terrain's 0/1 answer
+    sure = risk.confidences == 1.0
+    assert sure.any()
+    assert np.allclose(risk.p_high[sure], (risk.risk_level[sure] == "high") | (risk.risk_level[sure] == "no data"))

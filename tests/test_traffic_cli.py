@@ -33,8 +33,13 @@ def test_ingest_reports_bad_rows_and_keeps_good(tmp_path, capsys):
     m = TrafficabilityModel.load(model, bind=False)
     assert m.queue("sand", 12).tolist() == pytest.approx([0.1, 0.11, 0.13, 0.15])
     assert m.queue_size == 8
-    # A second ingest appends to the same model.
+    # Ingesting the same log again stores nothing twice (the model records it) ...
     assert main(["traffic", "ingest", str(log), "--model", str(model)]) == 0
+    assert "stored 0 samples" in capsys.readouterr().out
+    assert TrafficabilityModel.load(model, bind=False).predict("sand", 12).samples == 4
+    # ... and another log appends to the same model.
+    log2 = write_csv(tmp_path / "log2.csv", [[i, "sand", 12.3, 0.2 + 0.01 * i, 2.0, 3.0] for i in range(4)])
+    assert main(["traffic", "ingest", str(log2), "--model", str(model)]) == 0
     assert TrafficabilityModel.load(model, bind=False).predict("sand", 12).samples == 8
 
 

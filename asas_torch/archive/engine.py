@@ -29,6 +29,7 @@ import numpy as np
 import torch
 
 from asas_torch.classify.classifier import TerrainClassifier, descriptor_for
+from asas_torch.classify.cnn import CNNClassifier
 from asas_torch.classify.library import TerrainLibrary
 from asas_torch.config import ClassifierConfig, PreprocessConfig
 
@@ -45,9 +46,14 @@ _MAX_PENDING_OVERLAYS = 32
 
 @dataclass
 class ArchiveSettings:
-    """What every worker of a run needs; sent to each worker once."""
+    """What every worker of a run needs; sent to each worker once.
 
-    library: TerrainLibrary
+    ``library`` is a :class:`TerrainLibrary`, or a trained CNN
+    (:meth:`CNNClassifier.load`, ``asas classify --model``), which carries
+    the class names, preprocessing and reference mean a run reads from a
+    library and classifies the cells itself (:attr:`model`)."""
+
+    library: TerrainLibrary | CNNClassifier
     out_dir: str
     classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
@@ -64,6 +70,12 @@ class ArchiveSettings:
     tune_malloc: bool = False
     #: Identity of the run: engines are cached per process under it.
     token: str = field(default_factory=lambda: uuid.uuid4().hex)
+
+    @property
+    def model(self) -> CNNClassifier | None:
+        """The CNN that classifies this run's cells (None: the library's
+        descriptor and classifier do)."""
+        return self.library if isinstance(self.library, CNNClassifier) else None
 
     @property
     def names(self) -> list[str]:
@@ -122,8 +134,13 @@ class Engine:
             torch.set_num_threads(int(settings.torch_threads))
         self.settings = settings
         lib = settings.library
-        self.descriptor = descriptor_for(lib)
-        self.classifier = TerrainClassifier.from_config(lib, settings.classifier, method=settings.method).refresh()
+        self.model = settings.model
+        if self.model is not None:
+            self.model.check_preprocess(settings.preprocess)
+            self.descriptor = self.classifier = None
+        else:
+            self.descriptor = descriptor_for(lib)
+            self.classifier = TerrainClassifier.from_config(lib, settings.classifier, method=settings.method).refresh()
         self.n_classes = len(lib.classes)
         self.names = settings.names
         self.levels, self.colours = indexed_palette(lib.classes)
@@ -131,11 +148,15 @@ class Engine:
 
     def describe_classify(self, cells: torch.Tensor, stage_s: dict) -> tuple[np.ndarray, np.ndarray]:
         t0 = time.perf_counter()
-        with torch.no_grad():
-            d = self.descriptor(cells) if len(cells) else torch.zeros(0, self.settings.library.dim)
-        t1 = time.perf_counter()
-        with torch.no_grad():
-            pred, conf = self.classifier.predict(d, cells.mean(dim=(1, 2, 3)))
+        if self.model is not None:  # the CNN reads the cells themselves: all of it is "classify"
+            t1 = t0
+            pred, conf = self.model.predict_with_confidence(cells)
+        else:
+            with torch.no_grad():
+                d = self.descriptor(cells) if len(cells) else torch.zeros(0, self.settings.library.dim)
+            t1 = time.perf_counter()
+            with torch.no_grad():
+                pred, conf = self.classifier.predict(d, cells.mean(dim=(1, 2, 3)))
         if self.settings.unknown_below > 0:
             pred = torch.where(conf < self.settings.unknown_below, torch.full_like(pred, self.n_classes), pred)
         stage_s["describe"] += t1 - t0

@@ -128,6 +128,7 @@ class TerrainClassifier:
             raise ValueError("library: it is empty; add labelled cells first")
         n_classes = len(lib.classes)
         if self.method == "knn":
+            lib.check_k(self.k)  # warns when k exceeds the library
             self.model_ = KNNClassifier(self.k, self.chunk_size).fit(lib.descriptors, lib.labels, n_classes)
         else:
             self.model_ = SVMClassifier(self.svm_kernel, self.svm_C).fit(lib.descriptors, lib.labels, n_classes)
@@ -170,6 +171,26 @@ class TerrainClassifier:
                 raise ValueError("intensities: needed for intensity thresholding (or set it to 'none')")
             pred = self.thresholder_.transform(pred, intensities)
         return pred, conf
+
+    def predict_proba(self, descriptors: torch.Tensor, intensities: torch.Tensor | None = None) -> torch.Tensor:
+        """``(M, C)`` class probabilities: the model's (k-NN votes, SVM
+        probabilities), with intensity thresholding applied as it is to the
+        labels: where a rule relabels a cell from its source class to its
+        target, the source's probability moves to the target."""
+        self.refresh()
+        x = torch.as_tensor(descriptors, dtype=torch.float32)
+        proba = torch.as_tensor(self.model_.predict_proba(x), dtype=torch.float32).clone()
+        if self.intensity_thresholding != "none" and self.thresholder_.rules:
+            if intensities is None:
+                raise ValueError("intensities: needed for intensity thresholding (or set it to 'none')")
+            pred = torch.as_tensor(self.model_.predict_with_confidence(x)[0])
+            moved = torch.as_tensor(self.thresholder_.transform(pred, intensities))
+            rows = torch.nonzero(moved != pred).flatten()
+            if len(rows):
+                src, dst = pred[rows], moved[rows]
+                proba[rows, dst] += proba[rows, src]
+                proba[rows, src] = 0.0
+        return proba
 
     # ------------------------------------------------------- cells directly
     def add_cells(self, cells: torch.Tensor, labels: Any, descriptor=None, groups: Any = None) -> "TerrainClassifier":

@@ -24,8 +24,7 @@ Its cost is reported beside the descriptors' in operations per cell
 from __future__ import annotations
 
 import copy
-import hashlib
-import io
+import dataclasses
 import logging
 import warnings
 from pathlib import Path
@@ -35,6 +34,8 @@ import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional as F
+
+from asas_torch.checkpoint_io import CheckpointError, load_checked, save_checked
 
 __all__ = ["TerrainCNN", "CNNClassifier", "build_augmentation", "exact_rotation90", "AUGMENTATIONS",
            "DEFAULT_AUGMENT", "CHECKPOINT_FORMAT", "CheckpointError"]
@@ -46,10 +47,6 @@ DEFAULT_AUGMENT = ("flip", "rot90", "photometric")
 #: ``format`` field of a CNN checkpoint.
 CHECKPOINT_FORMAT = "asas-terrain-cnn"
 _CHECKPOINT_VERSION = 1
-
-
-class CheckpointError(ValueError):
-    """A CNN checkpoint is not one, is damaged, or does not fit its use."""
 
 
 def _check_cells(cells: torch.Tensor, name: str = "cells") -> torch.Tensor:
@@ -524,10 +521,29 @@ class CNNClassifier:
         self._check_fitted()
         return self.reference_mean_
 
+    def check_preprocess(self, preprocess) -> None:
+        """Refuse cells cut or normalised otherwise than the training cells.
+
+        Args:
+            preprocess: a :class:`~asas_torch.config.PreprocessConfig` (or a
+                dict of its fields) the cells to classify come from.
+
+        Raises:
+            CheckpointError: naming the differing fields.
+        """
+        self._check_fitted()
+        got = preprocess if isinstance(preprocess, dict) else dataclasses.asdict(preprocess)
+        want = {"cell_size": self.cell_size_, **self.preprocess_config_}
+        diff = [f"{k} {got.get(k)!r} (trained on {want[k]!r})" for k in ("cell_size", "intensity_normalization")
+                if k in want and got.get(k) != want[k]]
+        if diff:
+            raise CheckpointError(f"CNN: cells preprocessed otherwise than its training cells: {'; '.join(diff)}")
+
     def save(self, path: str | Path, provenance: dict | None = None) -> Path:
         """Write the trained network, its class names, preprocessing and
-        training parameters to ``path`` with a SHA-256 of the content
-        (verified by :meth:`load`)."""
+        training parameters to ``path`` as a checked checkpoint
+        (:func:`asas_torch.checkpoint_io.save_checked`: content and file
+        SHA-256, verified by :meth:`load`; atomic)."""
         self._check_fitted()
         payload = {
             "format": CHECKPOINT_FORMAT,
@@ -549,20 +565,20 @@ class CNNClassifier:
         }
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
-        _save_checked(payload, path)
-        return path
+        return save_checked(payload, path, "CNN checkpoint")
 
     @classmethod
     def load(cls, path: str | Path) -> "CNNClassifier":
         """A fitted classifier from :meth:`save`'s file.
 
         Raises:
-            CheckpointError: the file is missing, not a CNN checkpoint, of
-                another format version, or its content checksum does not
-                match (naming the file).
+            CheckpointError: (a ValueError) the file is missing, not a CNN
+                checkpoint, of another format version, or fails its content
+                or file checksum (:mod:`asas_torch.checkpoint_io`); the
+                message names the file.
         """
         path = Path(path)
-        payload = _load_checked(path)
+        payload = load_checked(path, "CNN checkpoint", legacy="refuse")
         if payload.get("format") != CHECKPOINT_FORMAT:
             raise CheckpointError(f"{path}: not a CNN checkpoint (format {payload.get('format')!r}, expected "
                                   f"{CHECKPOINT_FORMAT!r}); a terrain library goes to --library")
@@ -587,53 +603,3 @@ class CNNClassifier:
         clf.val_score_, clf.n_val_ = t.get("val_balanced_accuracy"), t.get("n_val")
         clf.provenance_ = dict(payload.get("provenance", {}))
         return clf
-
-
-# --------------------------------------------------------------------------- checksummed files
-
-_MAGIC = b"ASAS-CNN-SHA256 "
-
-
-def _save_checked(payload: dict, path: Path) -> None:
-    try:
-        from asas_torch.checkpoint_io import save_checked
-    except ImportError:
-        save_checked = None
-    if save_checked is not None:
-        save_checked(payload, path)
-        return
-    buf = io.BytesIO()
-    torch.save(payload, buf)
-    body = buf.getvalue()
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(_MAGIC + hashlib.sha256(body).hexdigest().encode() + b"\n" + body)
-    tmp.replace(path)
-
-
-def _load_checked(path: Path) -> dict:
-    if not path.is_file():
-        raise CheckpointError(f"{path}: CNN checkpoint not found")
-    try:
-        from asas_torch.checkpoint_io import load_checked
-    except ImportError:
-        load_checked = None
-    if load_checked is not None:
-        try:
-            return load_checked(path, "CNN checkpoint")
-        except CheckpointError:
-            raise
-        except ValueError as e:
-            raise CheckpointError(str(e)) from e
-    data = path.read_bytes()
-    head, _, body = data.partition(b"\n")
-    if not head.startswith(_MAGIC) or len(head) != len(_MAGIC) + 64:
-        raise CheckpointError(f"{path}: not a checksummed CNN checkpoint (no {_MAGIC.decode().strip()} header)")
-    if hashlib.sha256(body).hexdigest().encode() != head[len(_MAGIC):]:
-        raise CheckpointError(f"{path}: CNN checkpoint content does not match its SHA-256 (damaged or altered file)")
-    try:
-        payload = torch.load(io.BytesIO(body), map_location="cpu", weights_only=True)
-    except Exception as e:  # noqa: BLE001 - any unpickling failure is a bad file
-        raise CheckpointError(f"{path}: cannot read the CNN checkpoint: {e}") from e
-    if not isinstance(payload, dict):
-        raise CheckpointError(f"{path}: CNN checkpoint holds {type(payload).__name__}, expected a dict")
-    return payload

@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["LibraryError", "TerrainLibrary", "FORMAT", "FORMAT_VERSION", "file_sha256"]
+__all__ = ["LibraryError", "KLargerThanLibraryWarning", "TerrainLibrary", "FORMAT", "FORMAT_VERSION", "file_sha256"]
 
 FORMAT = "asas-terrain-library"
 FORMAT_VERSION = 2
@@ -43,6 +43,10 @@ READABLE_VERSIONS = (1, 2)
 class LibraryError(ValueError):
     """A library file is missing, damaged, of another format, or does not
     match the descriptor config it is used with."""
+
+
+class KLargerThanLibraryWarning(UserWarning):
+    """k-NN was asked for more neighbours than the library (or a class) holds."""
 
 
 def file_sha256(path: str | Path) -> str:
@@ -196,6 +200,24 @@ class TerrainLibrary(nn.Module):
     def counts(self) -> dict[str, int]:
         """Cells per class."""
         return dict(zip(self.classes, torch.bincount(self.labels, minlength=len(self.classes)).tolist()))
+
+    def check_k(self, k: int) -> int:
+        """The neighbours a k-NN can use: ``k``, or the library size with a
+        :class:`KLargerThanLibraryWarning` when ``k`` exceeds it (the vote
+        then covers the whole library, which is rarely what was meant)."""
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or k < 1:
+            raise ValueError(f"k: expected a positive integer, got {k!r}")
+        if k > len(self):
+            import warnings
+
+            warnings.warn(
+                f"k = {k} is larger than the library ({len(self)} cells: {self.counts()}); "
+                f"the k-NN uses all {len(self)}",
+                KLargerThanLibraryWarning,
+                stacklevel=3,
+            )
+            return len(self)
+        return int(k)
 
     def class_index(self, name: str) -> int:
         """Index of class ``name`` (error lists the classes)."""

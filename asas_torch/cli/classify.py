@@ -16,7 +16,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                                                    "(with --where, those it selects) instead of INPUTS")
     p.add_argument("--where", metavar="EXPR", help='select products of --index, e.g. "camera=NAVCAM and sol '
                                                    'between 100 and 200" (see docs/archive.md)')
-    p.add_argument("--library", default="checkpoints/hog.pt", help="library .pt (default: checkpoints/hog.pt)")
+    p.add_argument("--library", default=None, help="library .pt (default: checkpoints/hog.pt)")
+    p.add_argument("--model", metavar="FILE", help="classify with a trained CNN checkpoint (checkpoints/cnn.ckpt) "
+                                                   "instead of a library; its class names come from the file")
     p.add_argument("--out", required=True, help="output folder (cells/ parts, overlays/, summary.json, skipped.csv, "
                                                 "config.yaml)")
     p.add_argument("--format", default="parquet", choices=["parquet", "csv"],
@@ -73,7 +75,14 @@ def run(args: argparse.Namespace) -> int:
     if not 0 < args.overlay_scale <= 1:
         raise CLIError(f"--overlay-scale must be in (0, 1], got {args.overlay_scale}")
     inputs = _inputs(args)
-    lib = TerrainLibrary.load(args.library)
+    if args.model and args.library:
+        raise CLIError("give --library or --model, not both")
+    if args.model:
+        from asas_torch.classify.cnn import CNNClassifier
+
+        lib = CNNClassifier.load(args.model)  # stands in for the library (ArchiveSettings.model)
+    else:
+        lib = TerrainLibrary.load(args.library or "checkpoints/hog.pt")
     unknown = args.unknown_below if args.unknown_below is not None else cfg.pipeline.cell_unknown_threshold
     client = None
     if args.dask:

@@ -9,9 +9,8 @@ from __future__ import annotations
 
 import argparse
 import time
-from pathlib import Path
 
-from asas_torch.cli import add_config_options, resolve_config
+from asas_torch.cli import add_config_options, output_folder, resolve_config
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -27,8 +26,8 @@ def run(args: argparse.Namespace) -> int:
     # Imported here so `asas --help` does not import torch.
     from asas_torch.demo import run_demo
 
-    out = Path(args.out)
     cfg = resolve_config(args)
+    out = output_folder(args.out)
     t0 = time.perf_counter()
     print(f"asas demo: writing to {out.resolve()}")
     run_demo(out, cfg, seed=args.seed, quick=args.quick)

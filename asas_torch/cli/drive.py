@@ -8,7 +8,7 @@ import functools
 import sys
 import warnings
 
-from asas_torch.cli import CLIError, add_config_options, resolve_config
+from asas_torch.cli import CLIError, add_config_options, output_folder, resolve_config
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -55,6 +55,7 @@ def run(args: argparse.Namespace) -> int:
         raise CLIError("give either --slope or --slopes/--depth, not both")
     if args.report_every < 1:
         raise CLIError(f"--report-every: must be >= 1, got {args.report_every}")
+    output_folder(args.out)
     if args.library is None:
         print("asas drive: no --library: building one from the embedded synthetic default "
               "(synthetic textures; give --library for real terrain)")

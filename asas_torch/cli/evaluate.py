@@ -21,10 +21,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--methods", help="comma-separated subset of: nn,knn,knn_it_fixed,knn_it_adaptive,svm,"
                                      "knn_cv,svm_it_adaptive,cnn (default: the first five; cnn is the "
                                      "Lightning CNN baseline on the raw cells)")
-    p.add_argument("--cnn-epochs", type=int, default=12, help="training epochs of the cnn method (default 12)")
+    p.add_argument("--cnn-epochs", type=_positive_epochs, default=12,
+                   help="at most this many training epochs of the cnn method, >= 1 (default 12)")
     p.add_argument("--seed", type=int, default=0, help="fold assignment seed")
     p.add_argument("--out", required=True, help="output folder (metrics.json, table.md, PNGs, tensorboard/)")
     p.set_defaults(func=run)
+
+
+def _positive_epochs(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--cnn-epochs must be an integer >= 1, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"--cnn-epochs must be an integer >= 1, got {value}")
+    return value
 
 
 def _load_test(root: str, classes: list[str]):
@@ -56,7 +67,10 @@ def run(args: argparse.Namespace) -> int:
     from asas_torch.data.cells import load_cell_folder
     from asas_torch.descriptors.registry import build_descriptor
 
+    from asas_torch.cli import output_folder
+
     cfg = resolve_config(args)
+    output_folder(args.out)  # --out must be a folder: checked before any work
     dcfg = cfg.descriptor if not args.descriptor else dataclasses.replace(cfg.descriptor, name=args.descriptor)
     cfg = dataclasses.replace(cfg, descriptor=dcfg)
     classes = _classes(args.classes) or list(cfg.classifier.classes)

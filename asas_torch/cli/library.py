@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from asas_torch.cli import CLIError, add_config_options, resolve_config
+from asas_torch.cli import CLIError, add_config_options, output_file, resolve_config
 
 
 def _classes(text: str | None):
@@ -39,6 +39,7 @@ def run_build(args: argparse.Namespace) -> int:
     from asas_torch.classify.build import build_library
 
     cfg = resolve_config(args)
+    output_file(args.output, option="-o/--output")  # a folder here is an error before the build
     dcfg = cfg.descriptor
     if args.descriptor:
         dcfg = dataclasses.replace(dcfg, name=args.descriptor)

@@ -12,7 +12,7 @@ import json
 import sys
 from pathlib import Path
 
-from asas_torch.cli import CLIError, add_config_options, resolve_config
+from asas_torch.cli import CLIError, add_config_options, output_folder, resolve_config
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -24,6 +24,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("log", help="CSV drive log")
     q.add_argument("--model", required=True, help="model file (created if absent)")
     q.add_argument("--queue-size", type=int, help="N for a new model (default: config traffic.queue_size)")
+    q.add_argument("--lock-timeout", type=float, default=30.0, metavar="S",
+                   help="seconds to wait while another process writes the model (default 30; 0: fail at once)")
     add_config_options(q)
     q.set_defaults(func=_ingest)
 
@@ -90,17 +92,33 @@ def _report_errors(errors: list[str], limit: int = 20) -> None:
 
 def _ingest(args) -> int:
     from asas_torch.traffic import TrafficabilityModel
-    from asas_torch.traffic.logs import read_log
+    from asas_torch.traffic.ingest import ingest_log
 
     path = Path(args.model)
-    model = TrafficabilityModel.open(path, **_model_kwargs(args))
-    log = read_log(args.log, terrains=model.terrains)
-    _report_errors(log.errors)
-    rep = model.add_many(log.terrain, log.pitch, log.slip, log.sinkage, log.roughness)
-    model.save(path)
-    model.close()
-    skipped = ", ".join(f"{v} {k}" for k, v in rep.skipped.items()) or "none"
-    print(f"{path}: stored {rep.accepted} samples from {args.log}; skipped by rule: {skipped}; bad rows: {len(log.errors)}")
+    log_path = Path(args.log)
+    if not log_path.is_file():
+        raise CLIError(f"{log_path}: log file not found" if not log_path.exists() else f"{log_path}: is not a file")
+    kwargs = _model_kwargs(args)  # config errors stop here, before the model is touched
+    # One writer at a time: the model's lock is held from open to close, and
+    # the log's rows go in as one journaled batch with the log's identity, so
+    # a kill at any moment leaves all of them or none, and a re-run (after a
+    # crash or after success) takes only rows the model does not have yet.
+    model = TrafficabilityModel.open(path, lock_timeout=args.lock_timeout, **kwargs)
+    try:
+        result = ingest_log(model, log_path)
+        _report_errors(result.errors)
+        if result.record is not None:
+            model.save(path)
+    finally:
+        model.close()
+    skipped = ", ".join(f"{v} {k}" for k, v in result.skipped.items()) or "none"
+    if result.record is None:
+        print(f"{path}: stored 0 samples from {args.log}: the model already has all its {result.already_taken} "
+              "lines (ingested before)")
+    else:
+        again = f" (its first {result.already_taken} lines were ingested before)" if result.already_taken else ""
+        print(f"{path}: stored {result.accepted} samples from {args.log}{again}; skipped by rule: {skipped}; "
+              f"bad rows: {len(result.errors)}")
     for name in model.terrains:
         l2m, m2h = model.thresholds(name)
         print(f"  {name}: L2M {l2m}, M2H {m2h}")
@@ -131,10 +149,12 @@ def _load_prior(args):
     from asas_torch.traffic.persistence import MAGIC
 
     model = None
+    if args.queue_size is not None:
+        TrafficabilityModel._check_queue_size(args.queue_size, len(resolve_config(args).traffic.terrains))
     if args.prior:
         prior = Path(args.prior)
         if not prior.is_file():
-            raise FileNotFoundError(f"{prior}: prior not found")
+            raise FileNotFoundError(f"{prior}: prior not found" if not prior.exists() else f"{prior}: is not a file")
         with open(prior, "rb") as fh:
             is_model = fh.read(len(MAGIC)) == MAGIC.encode()
         if is_model:
@@ -155,8 +175,9 @@ def _replay(args) -> int:
     from asas_torch.traffic.replay import replay, write_history
     from asas_torch.viz.traffic import plot_slip_vs_slope, plot_thresholds
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    from asas_torch.traffic.names import terrain_path
+
+    out = output_folder(args.out)
     model = _load_prior(args)
     before = {t: model.thresholds(t) for t in model.terrains}
     log = read_log(args.log, terrains=model.terrains)
@@ -165,8 +186,8 @@ def _replay(args) -> int:
     csv_path = write_history(history, out / "thresholds.csv")
     print(f"replayed {len(log)} samples (N = {model.queue_size}); thresholds over time: {csv_path}")
     for name in model.terrains:
-        plot_thresholds(history, name, out / f"thresholds_{name}.png")
-        plot_slip_vs_slope(model, name, out / f"slip_vs_slope_{name}.png")
+        plot_thresholds(history, name, terrain_path(out, "thresholds_", name, ".png"))
+        plot_slip_vs_slope(model, name, terrain_path(out, "slip_vs_slope_", name, ".png"))
         print(f"  {name}: L2M {before[name][0]} -> {model.thresholds(name)[0]}, M2H {before[name][1]} -> {model.thresholds(name)[1]}")
     model.save(out / "model.txt")
     model.close()
@@ -179,13 +200,15 @@ def _sled(args) -> int:
 
     if args.queue_size < 4:
         raise CLIError("--queue-size: must be at least 4")
+    from asas_torch.traffic.model import TrafficabilityModel
+
+    TrafficabilityModel._check_queue_size(args.queue_size, 3)  # memory check before any work
+    out = output_folder(args.out) if args.out else None
     result = run_sled_test(queue_size=args.queue_size, n_readings=args.readings, seed=args.seed)
     print(result.transcript)
-    if args.out:
+    if out is not None:
         from asas_torch.viz.traffic import plot_slip_vs_slope
 
-        out = Path(args.out)
-        out.mkdir(parents=True, exist_ok=True)
         (out / "sled_transcript.txt").write_text(result.transcript + "\n")
         last = result.steps[-1] if result.steps else None
         plot_slip_vs_slope(result.model, result.terrain, out / "sled_slip_vs_slope.png",

@@ -35,7 +35,8 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from asas_torch.pipeline.step import UNKNOWN, StepResult
+from asas_torch.pipeline.risk import UNKNOWN
+from asas_torch.pipeline.step import StepResult
 from asas_torch.traffic.logs import csv_number
 
 __all__ = [

@@ -196,7 +196,7 @@ def run_drive(
         out_dir: output folder.
         config: :class:`~asas_torch.config.Config`.
         library: a ``TerrainLibrary`` (or a path to one, or a
-            :class:`~asas_torch.pipeline.step.CellClassifier`); default: built
+            :class:`~asas_torch.pipeline.adapters.CellClassifier`); default: built
             from the embedded synthetic default.
         model: a ``TrafficabilityModel`` or a path to a saved one; default:
             the simulated Lafarge prior.
@@ -209,7 +209,8 @@ def run_drive(
         :class:`DriveFiles`.
     """
     from asas_torch.pipeline.report import MissionReport
-    from asas_torch.pipeline.step import RoverStep, as_classifier
+    from asas_torch.pipeline.adapters import as_classifier
+    from asas_torch.pipeline.step import RoverStep
 
     t0 = time.perf_counter()
     cfg = config or Config()

@@ -216,6 +216,10 @@ class MissionReport:
                 name = risk.name_of(int(risk.big.labels[i, j]))
                 worst = str(risk.big_worst_risk[i, j]) if risk.big_worst_risk is not None else level
                 spread = f"<br><small>worst sub-cell: {html.escape(worst)}</small>" if worst != level else ""
+                if risk.big_p_high is not None and math.isfinite(float(risk.big_p_high[i, j])):
+                    # Where uncertainty about the terrain, not the terrain itself, makes the cell high.
+                    why = " (uncertain terrain)" if bool(risk.big_high_by_uncertainty[i, j]) else ""
+                    spread += f"<br><small>P(high) {100 * risk.big_p_high[i, j]:.0f}%{why}</small>"
                 out.append(
                     f"<td style='background:{_rgb_css(color)}'>{html.escape(name)} "
                     f"{_fmt(100 * risk.big.confidence[i, j], '.0f', '%')}<br>"

@@ -86,7 +86,7 @@ def risk_overlay(image, risk, fill_alpha: float = 0.28, legend: bool = True) -> 
 
     Args:
         image: ``(H, W)`` float grayscale in [0, 1].
-        risk: the :class:`~asas_torch.pipeline.step.RiskMap` of that image.
+        risk: the :class:`~asas_torch.pipeline.risk.RiskMap` of that image.
         fill_alpha: opacity of the risk fill of each big cell.
         legend: add a legend strip under the image.
 
