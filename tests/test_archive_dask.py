@@ -9,7 +9,10 @@ import time
 
 import pytest
 
-distributed = pytest.importorskip("distributed")
+if os.environ.get("CI"):
+    import distributed  # CI installs the Dask extra (README): these tests never skip there
+else:
+    distributed = pytest.importorskip("distributed")
 
 from _libraries import small_library  # noqa: E402
 from asas_torch.archive import classify_archive  # noqa: E402

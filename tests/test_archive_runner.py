@@ -250,3 +250,32 @@ def test_partition_plan():
     big = [(str(i), str(i)) for i in range(1_000_000)]
     assert len(plan_partitions(big, "r", None, 64)) == 512  # 1,000,000 / (8 x 64) = 1954 per partition
     assert os.path.sep not in parts[0].part_id
+
+
+def test_classify_an_index_selection_of_real_pds_products(pds_root, tmp_path):
+    """`asas index` then `asas classify --index --where`: only the selected
+    real products are read, each once, with their label metadata on every
+    row; the MSL Navcam frame is mostly gravel and bedrock."""
+    vol = tmp_path / "volume"
+    for sub, names in (("msl", ["NRB_701384494RAD_F0933408NCAM00200M1", "RLB_701384675RAS_F0933408RHAZ00337M1"]),
+                       ("mer", ["1n579700548ffld2fcp1981l0m1", "1f581291004ednd2fcp1121r0m1"])):
+        (vol / sub).mkdir(parents=True)
+        for stem in names:
+            for f in pds_root.glob(stem + "*"):
+                shutil.copyfile(f, vol / sub / f.name)
+    index = tmp_path / "index.parquet"
+    assert main(["index", str(vol), "-o", str(index), "--workers", "0", "--no-progress"]) == 0
+    out = tmp_path / "navcam"
+    lib = Path(__file__).resolve().parents[1] / "checkpoints" / "hog.pt"
+    assert main(["classify", "--index", str(index), "--where", "camera=NAVCAM", "--library", str(lib),
+                 "--out", str(out), "--workers", "0"]) == 0
+    t = read_cells(out).to_pandas()
+    assert sorted(set(t["product_id"])) == ["1N579700548FFLD2FCP1981L0M1", "NRB_701384494RAD_F0933408NCAM00200M1"]
+    s = json.loads((out / "summary.json").read_text())
+    assert (s["images"], s["skipped"]) == (2, [])
+    msl = t[t["product_id"].str.startswith("NRB")]
+    assert (msl["sol"] == 3423).all() and (msl["instrument"] == "NAV_RIGHT_B").all()
+    assert np.allclose(msl["rover_pitch_deg"], 11.41, atol=0.005)  # the label's attitude (data.md)
+    share = msl["label"].value_counts(normalize=True)
+    assert share.get("sand", 0.0) < 0.10 and share.get("gravel", 0.0) + share.get("bedrock", 0.0) > 0.90
+    assert len(msl) == 12 * 20  # 1024x1024: 614 rows below the far field -> 12 x 20 cells of 50 px
