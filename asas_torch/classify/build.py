@@ -43,7 +43,7 @@ def library_from_cells(labelled, descriptor_config: Any = None, preprocess_confi
         labelled = normalize_cells_by_group(labelled, ref)
     desc = descriptor if descriptor is not None else build_descriptor(dcfg)
     desc = desc.fit(labelled.cells) or desc
-    d = describe(desc, labelled.cells, chunk_size=getattr(dcfg, "chunk_size", 2048), progress=progress)
+    d = describe(desc, labelled.cells, chunk_size=dcfg.chunk_size, progress=progress)
     state = {k: v for k, v in desc.state_dict().items()}
     prov = dict(provenance or {})
     prov.setdefault("n_cells", len(labelled))

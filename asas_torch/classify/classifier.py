@@ -101,9 +101,9 @@ class TerrainClassifier:
             intensity_thresholding=config.intensity_thresholding,
             it_rules=config.it_rules,
             chunk_size=config.chunk_size,
-            svm_kernel=getattr(config, "svm_kernel", "linear"),
-            svm_C=getattr(config, "svm_C", 3.0),
-            adaptive_rule=getattr(config, "adaptive_rule", "loo"),
+            svm_kernel=config.svm_kernel,
+            svm_C=config.svm_C,
+            adaptive_rule=config.adaptive_rule,
         )
 
     # ------------------------------------------------------------------ fit
