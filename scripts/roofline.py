@@ -1,0 +1,311 @@
+"""The roofline of this machine and where each stage of ASAS sits on it.
+
+Measures, in one run:
+
+1. the ceilings: dense float32 GEMM FLOP/s (``torch.mm``, all threads) and
+   memory bandwidth (numpy copy and triad over arrays far larger than the
+   caches, STREAM style);
+2. each stage's rate on this machine: reading a 500x500 PNG and a
+   1024x1024 16-bit PDS product, preprocessing (crop + tile), HOG, GIST,
+   MR8 Textons, k-NN (k = 25, 32-d, 10,000 and 100,000 library cells), and
+   classifying an archive end to end (from ``scripts/bench_classify.py``'s
+   last full run, ``docs/results/bench/classify.json``);
+3. each stage's FLOPs and bytes per cell as run (FLOPs from
+   :func:`asas_torch.descriptors.complexity.implemented_ops`; bytes: the
+   arrays each pass reads and writes, an estimate stated per stage),
+
+and writes ``docs/performance.md`` (the table: achieved GFLOP/s and GB/s,
+the fraction of the ceiling that bounds the stage, where the rest of the
+time goes) and ``docs/images/roofline.png`` (the plot).
+
+Usage:
+    python scripts/roofline.py            # about 2 minutes on 2 cores
+    python scripts/roofline.py --quick    # smaller sizes, under a minute
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+
+def best_rate(fn, units: float, repeats: int = 3) -> float:
+    """``units`` per second of ``fn()``, best of ``repeats`` after a warm-up."""
+    fn()
+    best = 0.0
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        best = max(best, units / (time.perf_counter() - t))
+    return best
+
+
+# ------------------------------------------------------------------ ceilings
+def gemm_flops(n: int = 2048, repeats: int = 5) -> float:
+    import torch
+
+    a, b = torch.rand(n, n), torch.rand(n, n)
+    return best_rate(lambda: torch.mm(a, b), 2.0 * n**3, repeats)
+
+
+def memory_bandwidth(mb: int = 512, repeats: int = 5) -> dict:
+    """Bytes moved per second: copy (read + write) and triad (2 reads + write)."""
+    n = mb * 2**20 // 8
+    a, b, c = np.ones(n), np.ones(n), np.ones(n)
+    copy = best_rate(lambda: np.copyto(b, a), 2.0 * 8 * n, repeats)
+
+    def triad():
+        np.multiply(c, 3.0, out=a)
+        np.add(a, b, out=a)
+
+    # numpy's triad is two passes: c -> a, then a + b -> a (5 array passes).
+    tri = best_rate(triad, 5.0 * 8 * n, repeats)
+    return {"copy": copy, "triad": tri, "best": max(copy, tri)}
+
+
+# ------------------------------------------------------------------ stages
+def stage_rates(quick: bool, pds_root: Path) -> dict:
+    import torch
+
+    from asas_torch.classify.knn import KNNClassifier
+    from asas_torch.config import PreprocessConfig
+    from asas_torch.data.preprocess import preprocess_image
+    from asas_torch.data.readers import read_image
+    from asas_torch.data.synthetic import generate_scene, save_image_png
+    from asas_torch.descriptors import GIST, HOG, Textons
+
+    rng = np.random.default_rng(0)
+    out: dict = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        image, _ = generate_scene(seed=1, height=500, width=500)
+        png = Path(tmp) / "frame.png"
+        save_image_png(png, image)
+        n_png = 30 if quick else 100
+        out["read_png"] = {"per_s": best_rate(lambda: [read_image(png) for _ in range(n_png)], n_png),
+                           "cells_per_item": 60, "file_bytes": png.stat().st_size, "pixels": 500 * 500}
+    pds = pds_root / "NRB_701384494RAD_F0933408NCAM00200M1.IMG"
+    if pds.is_file():
+        n_pds = 10 if quick else 30
+        out["read_pds"] = {"per_s": best_rate(lambda: [read_image(pds) for _ in range(n_pds)], n_pds),
+                           "cells_per_item": 240, "file_bytes": pds.stat().st_size, "pixels": 1024 * 1024}
+    img = read_image(pds) if pds.is_file() else image
+    pre = PreprocessConfig()
+    out["preprocess"] = {"per_s": best_rate(lambda: preprocess_image(img, pre), 1.0, 10),
+                         "cells_per_item": len(preprocess_image(img, pre))}
+
+    def cells(n):
+        return torch.from_numpy(rng.random((n, 1, 50, 50), dtype=np.float32))
+
+    sizes = {"hog": 20_000 if quick else 60_000, "gist": 1_000 if quick else 3_000, "textons": 500 if quick else 1_500}
+    train = cells(200)
+    for name, mod in (("hog", HOG()), ("gist", GIST()), ("textons", Textons())):
+        if name == "textons":
+            mod.fit(train)
+        x = cells(sizes[name])
+        with torch.no_grad():
+            mod(x[:256])
+            out[name] = {"cells_per_s": best_rate(lambda: mod(x), sizes[name], 2), "module": mod}
+
+    for n_lib in (10_000, 100_000):
+        lib = torch.from_numpy(rng.standard_normal((n_lib, 32), dtype=np.float32))
+        y = torch.from_numpy(rng.integers(0, 3, n_lib))
+        q = torch.from_numpy(rng.standard_normal((20_000 if quick else 50_000, 32), dtype=np.float32))
+        knn = KNNClassifier(25).fit(lib, y, 3)
+        out[f"knn_{n_lib}"] = {"cells_per_s": best_rate(lambda: knn.predict(q), len(q), 2), "n_lib": n_lib}
+    return out
+
+
+def stage_costs(rates: dict) -> list[dict]:
+    """FLOPs and bytes per cell as run, and what they achieve."""
+    from asas_torch.descriptors.complexity import implemented_ops
+    from asas_torch.descriptors.hog import hog_scale_sizes
+
+    rows = []
+    f4 = 4  # bytes per float32
+    cell_bytes = 50 * 50 * f4
+    for key, what in (("read_png", "read a 500x500 PNG (decode, grey float32)"),
+                      ("read_pds", "read a 1024x1024 16-bit PDS product (label, array, stretch)")):
+        if key in rates:
+            r = rates[key]
+            # compressed file in, the decoded array and its float32 copy out
+            moved = r["file_bytes"] + r["pixels"] * (2 + 2 * f4)
+            rows.append({"stage": key, "what": what, "flops": None,
+                         "bytes": moved / r["cells_per_item"], "cells_per_s": r["per_s"] * r["cells_per_item"],
+                         "bytes_note": "file + decoded array + float32 image, per cell"})
+    r = rates["preprocess"]
+    rows.append({"stage": "preprocess", "what": "crop the far field, tile into 50x50 cells", "flops": None,
+                 "bytes": 2 * cell_bytes, "cells_per_s": r["per_s"] * r["cells_per_item"],
+                 "bytes_note": "each cell read once and written once"})
+    hog = rates["hog"]["module"]
+    sizes = hog_scale_sizes(50, hog.scales, hog.resize)
+    hog_bytes = cell_bytes + sum(2 * m * 50 * f4 + m * m * f4 for m in sizes if m != 50) + 32 * f4
+    for name, what, extra in (
+        ("hog", "HOG: 4 scales (resize GEMMs), gradients + binning (fused kernel)", hog_bytes),
+        ("gist", "GIST: 32 Gabor filters (separable / direct), mean magnitudes", None),
+        ("textons", "MR8 by FFT, maxima over orientations, nearest texton, histogram", None),
+    ):
+        mod = rates[name]["module"]
+        flops = float(implemented_ops(mod))
+        if extra is None:
+            # the responses as run: every filter's output written once and read once
+            n_out = 32 if name == "gist" else mod.mr8.kernels.shape[0]
+            extra = cell_bytes + 2 * n_out * cell_bytes + 32 * f4
+        rows.append({"stage": name, "what": what, "flops": flops, "bytes": float(extra),
+                     "cells_per_s": rates[name]["cells_per_s"],
+                     "bytes_note": "input, the intermediate responses written and read once, output"})
+    for n_lib in (10_000, 100_000):
+        r = rates[f"knn_{n_lib}"]
+        flops = 2.0 * 32 * n_lib + 3.0 * n_lib  # distance GEMM + norms and the group minima pass
+        block = 512
+        moved = 32 * f4 + n_lib * 32 * f4 / block + n_lib * f4 * 2  # query, library per block, distances w + r
+        rows.append({"stage": f"knn_{n_lib}", "what": f"k-NN, k = 25, 32-d, {n_lib:,}-cell library (exact)",
+                     "flops": flops, "bytes": moved, "cells_per_s": r["cells_per_s"],
+                     "bytes_note": "query, the library once per 512-query block, the distance block written and read"})
+    return rows
+
+
+def end_to_end(classify_json: Path, rows: list[dict]) -> dict | None:
+    if not classify_json.is_file():
+        return None
+    d = json.loads(classify_json.read_text())
+    out = {}
+    if "archive" in d:
+        a = d["archive"]
+        out["png"] = {"cells_per_s": a["classify_cells_per_s"], "images_per_s": a["classify_images_per_s"],
+                      "ratio_to_decode": a["ratio_to_decode"]}
+    if "pds" in d and "classify_per_s" in d["pds"]:
+        p = d["pds"]
+        out["pds"] = {"cells_per_s": p["classify_per_s"] * 240, "images_per_s": p["classify_per_s"],
+                      "ratio_to_read": p["ratio_to_read_parallel"]}
+    return out
+
+
+def plot(rows: list[dict], peak: float, bw: float, path: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7.5, 4.8))
+    ai = np.logspace(-2, 3, 200)
+    ax.loglog(ai, np.minimum(peak, bw * ai) / 1e9, "k-", lw=2, label=f"roof: {peak / 1e9:.0f} GFLOP/s, {bw / 1e9:.1f} GB/s")
+    for r in rows:
+        if r["flops"] is None:
+            continue
+        x = r["flops"] / r["bytes"]
+        y = r["flops"] * r["cells_per_s"] / 1e9
+        ax.plot(x, y, "o", ms=7)
+        ax.annotate(r["stage"], (x, y), textcoords="offset points", xytext=(6, 4), fontsize=8)
+    ax.set_xlabel("arithmetic intensity (FLOP per byte, as run)")
+    ax.set_ylabel("achieved GFLOP/s")
+    ax.set_title("ASAS stages on this machine (2 cores)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(loc="lower right", fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def report(rows, peak, bw, e2e, env) -> str:
+    lines = [
+        "# Performance: the roofline",
+        "",
+        "Regenerated by `python scripts/roofline.py` (this page and `docs/images/roofline.png`); "
+        f"measured {env['date']} on {env['cores']} cores, torch {env['torch']} with {env['threads']} threads.",
+        "",
+        "## The machine's ceilings",
+        "",
+        f"- dense float32 GEMM (`torch.mm`, 2048x2048): **{peak / 1e9:.1f} GFLOP/s**",
+        f"- memory bandwidth (numpy over {env['stream_mb']} MB arrays): copy {env['copy'] / 1e9:.1f} GB/s, "
+        f"triad {env['triad'] / 1e9:.1f} GB/s; **{bw / 1e9:.1f} GB/s** used as the roof",
+        f"- machine balance: {peak / bw:.1f} FLOP per byte (a stage below it is bound by memory, above it by "
+        "arithmetic)",
+        "",
+        "## Stages",
+        "",
+        "Per cell (a 50x50 cell; a 500x500 PNG holds 60 below the far field, a 1024x1024 product 240). "
+        "`fraction` is the achieved share of the ceiling that bounds the stage at its intensity: "
+        "min(peak, bandwidth x intensity).",
+        "",
+        "| stage | what | FLOP/cell | bytes/cell | FLOP/byte | cells/s | GFLOP/s | GB/s | fraction of roof |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        gbs = r["bytes"] * r["cells_per_s"] / 1e9
+        if r["flops"] is None:
+            frac = gbs * 1e9 / bw
+            lines.append(f"| {r['stage']} | {r['what']} | - | {r['bytes']:,.0f} | - | {r['cells_per_s']:,.0f} | - | "
+                         f"{gbs:.2f} | {100 * frac:.1f} % of bandwidth |")
+        else:
+            ai = r["flops"] / r["bytes"]
+            gfs = r["flops"] * r["cells_per_s"] / 1e9
+            roof = min(peak, bw * ai)
+            lines.append(f"| {r['stage']} | {r['what']} | {r['flops']:,.0f} | {r['bytes']:,.0f} | {ai:.1f} | "
+                         f"{r['cells_per_s']:,.0f} | {gfs:.2f} | {gbs:.2f} | {100 * gfs * 1e9 / roof:.1f} % |")
+    lines += ["", "Bytes per cell are estimates of the arrays each pass reads and writes:"]
+    for r in rows:
+        lines.append(f"- {r['stage']}: {r['bytes_note']}")
+    if e2e:
+        lines += ["", "## Classifying an archive end to end", "",
+                  "From `scripts/bench_classify.py`'s last full run (`docs/results/bench/classify.json`), "
+                  "worker processes on both cores:", ""]
+        if "png" in e2e:
+            p = e2e["png"]
+            lines.append(f"- 500x500 PNGs: {p['images_per_s']:.1f} images/s, {p['cells_per_s']:,.0f} cells/s, "
+                         f"{100 * p['ratio_to_decode']:.0f} % of the rate of merely decoding them")
+        if "pds" in e2e:
+            p = e2e["pds"]
+            lines.append(f"- 1024x1024 16-bit PDS products: {p['images_per_s']:.1f} products/s, "
+                         f"{p['cells_per_s']:,.0f} cells/s, {100 * p['ratio_to_read']:.0f} % of the parallel read rate")
+        lines += ["", "Reading bounds the archive: per cell, decoding a PNG costs more than HOG and k-NN together "
+                  "(the stage table above), so the end-to-end rate follows the read rate, not the descriptor's."]
+    lines += ["", "![roofline](images/roofline.png)", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--pds-root", default=str(ROOT.parent / "shared" / "data" / "pds"))
+    ap.add_argument("--classify-json", default=str(ROOT / "docs" / "results" / "bench" / "classify.json"))
+    ap.add_argument("-o", "--out", default=str(ROOT / "docs" / "performance.md"))
+    ap.add_argument("--plot", default=str(ROOT / "docs" / "images" / "roofline.png"))
+    ap.add_argument("--json", help="also write the numbers here")
+    args = ap.parse_args(argv)
+    import torch
+
+    stream_mb = 128 if args.quick else 512
+    peak = gemm_flops(1536 if args.quick else 2048)
+    mem = memory_bandwidth(stream_mb)
+    bw = mem["best"]
+    rates = stage_rates(args.quick, Path(args.pds_root))
+    rows = stage_costs(rates)
+    e2e = end_to_end(Path(args.classify_json), rows)
+    env = {"date": time.strftime("%Y-%m-%d"), "cores": len(__import__("os").sched_getaffinity(0)),
+           "torch": torch.__version__, "threads": torch.get_num_threads(), "stream_mb": stream_mb,
+           "copy": mem["copy"], "triad": mem["triad"]}
+    plot(rows, peak, bw, Path(args.plot))
+    Path(args.out).write_text(report(rows, peak, bw, e2e, env))
+    for r in rows:
+        ach = "" if r["flops"] is None else f"{r['flops'] * r['cells_per_s'] / 1e9:7.2f} GFLOP/s"
+        print(f"{r['stage']:<14} {r['cells_per_s']:>12,.0f} cells/s {ach}")
+    print(f"peak {peak / 1e9:.1f} GFLOP/s, bandwidth {bw / 1e9:.1f} GB/s; wrote {args.out} and {args.plot}")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"peak_flops": peak, "bandwidth": mem, "rows": rows, "end_to_end": e2e},
+                                              indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
