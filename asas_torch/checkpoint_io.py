@@ -38,6 +38,8 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+from asas_torch.atomic import atomic_write_bytes
+
 __all__ = [
     "CheckpointError",
     "UncheckedCheckpointWarning",
@@ -115,19 +117,6 @@ def content_sha256(payload: dict) -> str:
 
 
 # ------------------------------------------------------------------ write
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def save_checked(payload: dict, path: str | Path, what: str = "checkpoint") -> Path:
     """Write ``payload`` (a dict of tensors, numbers, strings, lists, dicts)
     as a checked checkpoint, atomically.
@@ -161,18 +150,7 @@ def save_checked(payload: dict, path: str | Path, what: str = "checkpoint") -> P
     raw = buf.getvalue()
     data = raw + TRAILER + hashlib.sha256(raw).hexdigest().encode() + b"\n"
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-    _fsync_dir(path.parent)
-    return path
+    return atomic_write_bytes(path, data)
 
 
 # ------------------------------------------------------------------- read

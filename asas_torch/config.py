@@ -70,7 +70,9 @@ class PreprocessConfig:
 class DescriptorConfig:
     """Texture descriptor parameters (thesis 3.2); every tuned one is a field."""
 
-    name: Literal["hog", "gist", "textons"] = "hog"
+    #: "fused": the descriptors named in ``parts``, concatenated with
+    #: per-block scaling (asas_torch/descriptors/fused.py).
+    name: Literal["hog", "gist", "textons", "fused"] = "hog"
     scales: list[float] = field(default_factory=lambda: [1.0, 2.0, 4.0, 6.0])
     n_orientations: int = 8
     #: Rotational invariance for HOG and GIST: none / local / global.
@@ -102,6 +104,8 @@ class DescriptorConfig:
     conv: Literal["auto", "direct", "fft", "separable"] = "auto"
     #: Lloyd iterations (at most) for the texton k-means.
     kmeans_iters: int = 100
+    #: The parts of a "fused" descriptor (ignored by the others).
+    parts: list[str] = field(default_factory=lambda: ["hog", "gist", "textons"])
 
 
 @dataclass
@@ -139,8 +143,13 @@ class ClassifierConfig:
     adaptive_rule: Literal["loo", "youden"] = "loo"
     #: Multi-class SVM (thesis future work) on standardised descriptors.
     #: (linear, C = 3 scored best in grouped CV; docs/results/sweep_defaults.md)
-    svm_kernel: Literal["rbf", "linear", "poly"] = "linear"
-    svm_C: float = 3.0
+    #: Re-chosen on leave-sol-range-out CV (docs/results/sweep_defaults_sol_range.md):
+    #: rbf, C = 1 (82.3 %) over linear, C = 3 (81.4 %; the panorama sweep's choice).
+    svm_kernel: Literal["rbf", "linear", "poly"] = "rbf"
+    svm_C: float = 1.0
+    #: Calibration of predict_proba in ``asas eval`` (asas_torch/classify/calibration.py):
+    #: isotonic measured the lowest ECE on the sol-range split (docs/results/calibration_sol_split.md).
+    calibration: Literal["none", "temperature", "isotonic"] = "isotonic"
 
 
 @dataclass
@@ -349,7 +358,7 @@ def _distinct_names(v) -> bool:
 
 
 def _terrain_names(v) -> bool:
-    from asas_torch.traffic.names import TERRAIN_NAME
+    from asas_torch.names import TERRAIN_NAME
 
     return _distinct_names(v) and all(TERRAIN_NAME.fullmatch(x) for x in v)
 

@@ -25,6 +25,7 @@ descriptor:
   hog_magnitude: mean
   conv: auto
   kmeans_iters: 100
+  parts: [hog, gist, textons]
 classifier:
   k: 15
   intensity_thresholding: adaptive
@@ -36,8 +37,9 @@ classifier:
   chunk_size: 8192
   fifo_capacity: 0
   adaptive_rule: loo
-  svm_kernel: linear
-  svm_C: 3.0
+  svm_kernel: rbf
+  svm_C: 1.0
+  calibration: isotonic
 traffic:
   terrains: [bedrock, gravel, sand]
   queue_size: 20

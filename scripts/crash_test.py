@@ -1,8 +1,8 @@
 """Crash and concurrency test of ``asas traffic ingest`` (docs/reliability.md).
 
 Kill trials: an ingest of a fresh drive log into one model file is SIGKILLed
-at a random moment (uniform over 1.2 x its measured run time, so some runs
-finish); then the model must load, hold that log's samples all or not at all,
+at a random moment (uniform over 1.1 x its measured run time, so some runs
+finish; the run time is re-measured on every full re-run, as load changes); then the model must load, hold that log's samples all or not at all,
 and equal a reference built from exactly the logs the model records, in their
 order. The same ingest is then re-run to completion and must store the rest
 once (never a sample twice). Every few trials an already-ingested log is
@@ -103,8 +103,19 @@ class Runner:
         if self.use_subprocess:
             proc.communicate()
             return proc.returncode
-        _, status = os.waitpid(proc, 0)
-        return -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
+        deadline = time.monotonic() + 120  # a hung child is a failure, not a hung test
+        while True:
+            pid, status = os.waitpid(proc, os.WNOHANG)
+            if pid:
+                return -os.WTERMSIG(status) if os.WIFSIGNALED(status) else os.WEXITSTATUS(status)
+            if time.monotonic() > deadline:
+                os.kill(proc, signal.SIGKILL)
+                os.waitpid(proc, 0)
+                raise RuntimeError(f"ingest child {proc} did not finish in 120 s")
+            time.sleep(0.01)
+
+
+_REFERENCES: dict = {}
 
 
 def reference_state(model_path: Path, logs: dict[str, Path], queue_size: int):
@@ -115,6 +126,11 @@ def reference_state(model_path: Path, logs: dict[str, Path], queue_size: int):
     from asas_torch.traffic.persistence import model_to_text
 
     problems = []
+    journal = model_path.with_name(model_path.name + ".journal")
+    if not model_path.exists() and (not journal.exists() or journal.stat().st_size == 0):
+        # Killed before the model file was first written: nothing was stored,
+        # nothing reported (a missing file with a non-empty journal is a loss).
+        return True, [], TrafficabilityModel(queue_size=queue_size)
     try:
         model = TrafficabilityModel.load(model_path, bind=False)
     except Exception as exc:  # noqa: BLE001 - any load failure is a finding
@@ -122,20 +138,28 @@ def reference_state(model_path: Path, logs: dict[str, Path], queue_size: int):
     shas = [r.sha256 for r in model.ingested_]
     if len(shas) != len(set(shas)):
         problems.append(f"a log recorded twice: {len(shas) - len(set(shas))} duplicate record(s)")
-    ref = TrafficabilityModel(queue_size=queue_size)
-    for rec in model.ingested_:
-        if rec.sha256 not in logs:
-            problems.append(f"unknown log record {rec.sha256[:12]}")
+    # The reference grows with the model's records (they are only ever
+    # appended), so it is built incrementally per model file.
+    cached = _REFERENCES.get(model_path)
+    if cached is None or shas[: len(cached[1])] != cached[1]:
+        cached = (TrafficabilityModel(queue_size=queue_size), [])
+    ref, applied = cached
+    for sha in shas[len(applied):]:
+        if sha not in logs:
+            problems.append(f"unknown log record {sha[:12]}")
             continue
-        ingest_log(ref, logs[rec.sha256])
+        ingest_log(ref, logs[sha])
+        applied.append(sha)
+    _REFERENCES[model_path] = (ref, applied)
     if model_to_text(model) != model_to_text(ref):
         problems.append("model state differs from the reference built from its recorded logs")
     return not problems, problems, model
 
 
-def run_trials(workdir: Path, trials: int, writers: int, rows: int = 30000, seed: int = 0,
+def run_trials(workdir: Path, trials: int, writers: int, rows: int = 10000, seed: int = 0,
                use_subprocess: bool = False, queue_size: int = 20, verbose: bool = True) -> dict:
-    """Run the kill and writer trials in ``workdir``; returns the counts."""
+    """Run the kill and writer trials in ``workdir``; returns the counts.
+    (Forked runs need ``torch.set_num_threads(1)`` in this process first.)"""
     import hashlib
 
     rng = random.Random(seed)
@@ -161,14 +185,17 @@ def run_trials(workdir: Path, trials: int, writers: int, rows: int = 30000, seed
              "writer_trials": 0, "writers_both_succeeded": 0, "writers_lock_error": 0, "writers_killed": 0,
              "samples_lost": 0, "samples_duplicated": 0, "state_mismatches": 0, "load_errors": 0, "problems": []}
 
-    # Calibrate the kill window on one full run.
+    # Calibrate the kill window: the second of two full runs (the first
+    # creates the model and warms this process's imports).
     model = workdir / "kill_model.txt"
-    t0 = time.perf_counter()
-    first = new_log()
+    first, second = new_log(), new_log()
     assert runner.wait(runner.start(first, model)) == 0, "calibration ingest failed"
+    reference_state(model, logs, queue_size)
+    t0 = time.perf_counter()
+    assert runner.wait(runner.start(second, model)) == 0, "calibration ingest failed"
     duration = time.perf_counter() - t0
     if verbose:
-        print(f"one ingest of {rows:,} rows: {duration:.2f} s (kill window 0..{1.2 * duration:.2f} s)")
+        print(f"one ingest of {rows:,} rows: {duration:.2f} s (kill window 0..{1.1 * duration:.2f} s)")
     expected_counts = {}
 
     def check(model_path: Path, what: str, must_have: list[Path]) -> None:
@@ -197,11 +224,11 @@ def run_trials(workdir: Path, trials: int, writers: int, rows: int = 30000, seed
         for p in problems:
             stats["problems"].append(f"{what}: {p}")
 
-    done = [first]
+    done = [first, second]
     for trial in range(trials):
         log = new_log()
         proc = runner.start(log, model)
-        time.sleep(rng.uniform(0, 1.2 * duration))
+        time.sleep(rng.uniform(0, 1.1 * duration))
         runner.kill(proc)
         code = runner.wait(proc)
         stats["kill_trials"] += 1
@@ -216,7 +243,10 @@ def run_trials(workdir: Path, trials: int, writers: int, rows: int = 30000, seed
             stats["killed_before_commit"] += 1
         check(model, f"kill trial {trial}", done + ([log] if code == 0 else []))
         # Re-run the same ingest to completion: it must take the log exactly once.
+        t0 = time.perf_counter()
         assert runner.wait(runner.start(log, model)) == 0, f"re-run of kill trial {trial} failed"
+        if not in_model:  # a full run: keep the kill window at the run time the machine gives now
+            duration = 0.5 * duration + 0.5 * (time.perf_counter() - t0)
         done.append(log)
         if trial % 5 == 4:  # an old log again: stores nothing
             assert runner.wait(runner.start(rng.choice(done[:-1]), model)) == 0
@@ -231,7 +261,7 @@ def run_trials(workdir: Path, trials: int, writers: int, rows: int = 30000, seed
         pa, pb = runner.start(a, model), runner.start(b, model)
         kill = trial % 2 == 1
         if kill:
-            time.sleep(rng.uniform(0, 2.0 * duration))
+            time.sleep(rng.uniform(0, 1.5 * duration))
             runner.kill(pa)
             runner.kill(pb)
         ca, cb = runner.wait(pa), runner.wait(pb)
@@ -254,7 +284,7 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", type=int, default=50, help="kill trials (default 50)")
     ap.add_argument("--writers", type=int, default=10, help="two-writer trials (default 10)")
-    ap.add_argument("--rows", type=int, default=30000, help="rows per log (default 30,000)")
+    ap.add_argument("--rows", type=int, default=10000, help="rows per log (default 10,000)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--subprocess", action="store_true", help="run the real `asas` executable (slower) instead of forks")
     ap.add_argument("--workdir", help="keep the files here (default: a temporary folder)")
@@ -262,7 +292,11 @@ def main(argv=None) -> int:
     if not args.subprocess and not hasattr(os, "fork"):
         print("crash_test: needs fork; use --subprocess", file=sys.stderr)
         return 2
-    import torch  # noqa: F401 - imported before forking, so each child starts fast
+    import torch
+
+    # Imported before forking, so each child starts fast; one thread, because
+    # a forked child cannot use an OpenMP pool its parent started (it hangs).
+    torch.set_num_threads(1)
 
     with tempfile.TemporaryDirectory() as tmp:
         work = Path(args.workdir) if args.workdir else Path(tmp)

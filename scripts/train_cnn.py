@@ -42,13 +42,12 @@ from asas_torch.data.cells import load_cell_folder  # noqa: E402
 from asas_torch.descriptors.registry import build_descriptor, describe  # noqa: E402
 
 CLASSES = ["sand", "bedrock", "gravel"]
-#: Augmentation variants of the ablation (the first is no augmentation).
+#: Augmentation variants of the ablation ("all" adds noise, blur and scale).
 VARIANTS = {
-    "none": (),
-    "flip+rot90": ("flip", "rot90"),
     "flip+rot90+photometric": ("flip", "rot90", "photometric"),
-    "flip+rot90+photometric+noise+blur": ("flip", "rot90", "photometric", "noise", "blur"),
+    "flip+rot90": ("flip", "rot90"),
     "all": ("flip", "rot90", "photometric", "noise", "blur", "scale"),
+    "none": (),
 }
 
 
@@ -133,7 +132,7 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--cells", default=str(ROOT.parent / "shared/data/mars/cells"))
     p.add_argument("--cut", type=int, default=401, help="first test sol (default 401)")
-    p.add_argument("--epochs", type=int, default=30)
+    p.add_argument("--epochs", type=int, default=20)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--augment", default=",".join(DEFAULT_AUGMENT),
                    help="comma-separated augmentation groups, or 'none' (default: the chosen set)")
@@ -170,25 +169,27 @@ def main(argv=None) -> int:
         results[key] = m
         print(f"{key}: test avg {pct(m['average'])} (val {pct(m['val_balanced_accuracy'])}), best epoch "
               f"{m['best_epoch']} of {m['epochs_run']}, {m['fit_s']:.0f} s", flush=True)
-        if chosen is None or m["val_balanced_accuracy"] > results[chosen[0]]["val_balanced_accuracy"]:
-            chosen = (key, clf)
-        (out / "results.json").write_text(json.dumps({"cut": args.cut, "results": results}, indent=2))
-
-    manifest = Path(args.cells).parent / "manifest.csv"
-    prov = {"cells": str(Path(args.cells).resolve()), "classes": CLASSES, "split": f"sol < {args.cut}",
-            "n_train": len(train), "augment": results[chosen[0]]["augment"],
-            "manifest_sha256": hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else None,
-            "test_average_sol_split": results[chosen[0]]["average"]}
-    summary = {"cut": args.cut, "n_train": len(train), "n_test": len(test), "train_counts": train.counts(),
-               "test_counts": test.counts(), "chosen_by_validation": chosen[0], "results": results}
-    (out / "results.json").write_text(json.dumps(summary, indent=2))
-    (out / "results.md").write_text(table(results))
+        if chosen is None or m["val_balanced_accuracy"] > results[chosen]["val_balanced_accuracy"]:
+            chosen = key
+            if not args.no_save:  # the best so far, so an interrupted ablation still leaves one
+                path = clf.save(args.checkpoint, provenance(args, train, m))
+                print(f"wrote {path} ({path.stat().st_size / 1024:.0f} KiB)", flush=True)
+        summary = {"cut": args.cut, "n_train": len(train), "n_test": len(test), "train_counts": train.counts(),
+                   "test_counts": test.counts(), "chosen_by_validation": chosen, "results": results}
+        (out / "results.json").write_text(json.dumps(summary, indent=2))
+        (out / "results.md").write_text(table(results))
     print(table(results))
-    print(f"chosen by validation balanced accuracy: {chosen[0]}")
-    if not args.no_save:
-        path = chosen[1].save(args.checkpoint, prov)
-        print(f"wrote {path} ({path.stat().st_size / 1024:.0f} KiB)")
+    print(f"chosen by validation balanced accuracy: {chosen}")
     return 0
+
+
+def provenance(args, train, m: dict) -> dict:
+    manifest = Path(args.cells).parent / "manifest.csv"
+    return {"cells": str(Path(args.cells).resolve()), "classes": CLASSES, "split": f"train sol < {args.cut}",
+            "n_train": len(train), "augment": m["augment"], "script": "scripts/train_cnn.py",
+            "manifest_sha256": hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else None,
+            "test_average_sol_split": float(m["average"]),
+            "val_balanced_accuracy": float(m["val_balanced_accuracy"])}
 
 
 if __name__ == "__main__":

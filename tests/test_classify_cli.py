@@ -68,7 +68,8 @@ def test_eval_cnn_baseline_on_the_same_harness(synthetic_cells_dir, tmp_path):
     out = tmp_path / "eval"
     assert main(["eval", "--train", str(synthetic_cells_dir), "--test", str(synthetic_cells_dir), "--descriptor", "hog",
                  "--classes", "sand,bedrock,gravel", "--methods", "knn,cnn", "--cnn-epochs", "3",
-                 "--out", str(out)]) == 0
+                 # Calibration would train 4 more CNNs on inner folds (tests/test_classify_calibration.py).
+                 "--calibration", "none", "--out", str(out)]) == 0
     m = json.loads((out / "metrics.json").read_text())
     assert set(m["methods"]) == {"knn", "cnn"}
     cnn = m["methods"]["cnn"]

@@ -179,7 +179,8 @@ def test_sigkill_during_save(tmp_path, mode):
     proc.start()
     proc.join(60)
     assert proc.exitcode == -signal.SIGKILL
-    assert any(p.name.startswith(".model.txt.tmp") for p in tmp_path.iterdir())
+    # the temporary file of the interrupted save (asas_torch.atomic.temp_path) is left, the model intact
+    assert any(p.name.startswith(".model.txt.") and p.name.endswith(".tmp") for p in tmp_path.iterdir())
     back = TrafficabilityModel.load(path, bind=False)
     assert back.seq_ == 50
     assert_same(back, reference(50))

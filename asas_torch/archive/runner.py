@@ -37,8 +37,9 @@ from asas_torch.classify.library import TerrainLibrary
 from asas_torch.data.discover import ArchiveError, find_images
 
 from .engine import ArchiveSettings, Partition, PartitionReport, run_partition
-from .writers import FORMATS, archive_totals, atomic_write_text, clean_temporaries, done_keys, merge_csv, \
-    write_skipped
+from asas_torch.atomic import atomic_write_text
+
+from .writers import FORMATS, archive_totals, clean_temporaries, done_keys, merge_csv, write_skipped
 
 __all__ = ["classify_archive", "ArchiveSummary", "plan_partitions", "default_workers", "run_settings",
            "LOCK_NAME"]

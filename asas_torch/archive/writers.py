@@ -25,15 +25,16 @@ from __future__ import annotations
 import csv
 import json
 import os
-import uuid
 from pathlib import Path
 from typing import Iterable, Sequence
 
 import numpy as np
 import pyarrow as pa
 
+from asas_torch.atomic import atomic_write_text, fsync_dir, temp_path
+
 __all__ = ["CELL_SCHEMA", "FORMATS", "cells_table", "write_part", "part_files", "done_keys", "archive_totals",
-           "write_skipped", "read_cells", "merge_csv", "clean_temporaries", "atomic_write_text"]
+           "write_skipped", "read_cells", "merge_csv", "clean_temporaries"]
 
 #: Output formats of the cell rows.
 FORMATS = ("parquet", "csv")
@@ -94,37 +95,6 @@ def cells_table(images: Sequence[dict], names: Sequence[str]) -> pa.Table:
     return pa.Table.from_pydict(cols, schema=CELL_SCHEMA)
 
 
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:  # not every filesystem lets a folder be opened
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _tmp_name(final: Path) -> Path:
-    # Unique per attempt: a retried task never writes into another's temp file.
-    return final.with_name(f".{final.name}.{os.getpid()}.{uuid.uuid4().hex[:8]}.tmp")
-
-
-def atomic_write_text(path: str | Path, text: str) -> Path:
-    """Write ``text`` to ``path`` through a temporary file, fsync and rename."""
-    path = Path(path)
-    tmp = _tmp_name(path)
-    with open(tmp, "w", encoding="utf-8", newline="") as f:
-        f.write(text)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
-    return path
-
-
 def write_part(table: pa.Table, out_dir: str | Path, part_id: str, fmt: str = "parquet",
                class_counts: dict | None = None) -> Path:
     """Write one partition's rows as ``OUT/cells/part-<part_id>.<fmt>``,
@@ -134,7 +104,7 @@ def write_part(table: pa.Table, out_dir: str | Path, part_id: str, fmt: str = "p
     folder = Path(out_dir) / "cells"
     folder.mkdir(parents=True, exist_ok=True)
     final = folder / f"part-{part_id}.{fmt}"
-    tmp = _tmp_name(final)
+    tmp = temp_path(final)
     keys = list(dict.fromkeys(table.column("image").to_pylist())) if table.num_rows else []
     if fmt == "parquet":
         import pyarrow.parquet as pq
@@ -149,7 +119,7 @@ def write_part(table: pa.Table, out_dir: str | Path, part_id: str, fmt: str = "p
     with open(tmp, "rb+") as f:
         os.fsync(f.fileno())
     os.replace(tmp, final)
-    _fsync_dir(folder)
+    fsync_dir(folder)
     return final
 
 
@@ -242,7 +212,7 @@ def merge_csv(out_dir: str | Path) -> Path:
     import pyarrow.parquet as pq
 
     final = Path(out_dir) / "cells.csv"
-    tmp = _tmp_name(final)
+    tmp = temp_path(final)
     with pacsv.CSVWriter(tmp, CELL_SCHEMA) as writer:
         for p in part_files(out_dir):
             table = pq.read_table(p) if p.suffix == ".parquet" else _read_csv_columns(p, CELL_SCHEMA.names)

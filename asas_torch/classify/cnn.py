@@ -93,7 +93,7 @@ class TerrainCNN(nn.Module):
     """A residual network for small grey cells: a 3x3 stem at full resolution,
     three basic blocks that each halve the resolution (50 -> 25 -> 13 -> 7 px)
     with ``width``, ``2 width``, ``4 width`` channels, global average pooling
-    and a linear head. With ``width = 16``: 77 k parameters, 17.6 MFLOP per
+    and a linear head. With ``width = 16``: 77,587 parameters, 17.3 MFLOP per
     50x50 cell. Works on any cell size of at least 16 px.
 
     Args:
@@ -302,6 +302,29 @@ def _lightning_module(model: TerrainCNN, augment: nn.Module, class_weight: torch
     return LitTerrainCNN()
 
 
+@torch.no_grad()
+def _recalibrate_batchnorm(model: nn.Module, cells: torch.Tensor, batch_size: int) -> None:
+    """Recompute every batch norm's running mean and variance as the plain
+    average over the training cells, with the final weights. The running
+    averages of training (momentum 0.1) lag the weights and, after a short
+    training, still hold much of their initial values: on 120 synthetic cells
+    and 3 epochs that alone cost 34 points (0.57 against 0.91 accuracy)."""
+    bns = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+    if not bns or not len(cells):
+        return
+    saved = [m.momentum for m in bns]
+    for m in bns:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average over the batches below
+    model.train()
+    for chunk in cells.split(max(batch_size, 2)):
+        if len(chunk) > 1:
+            model(chunk)
+    for m, mom in zip(bns, saved):
+        m.momentum = mom
+    model.eval()
+
+
 class CNNClassifier:
     """scikit-learn style CNN classifier on ``(B, 1, h, w)`` cells in [0, 1].
 
@@ -448,6 +471,7 @@ class CNNClassifier:
             trainer.fit(lit, loader, val_loader)
         if lit.best_state is not None:
             model.load_state_dict(lit.best_state)
+        _recalibrate_batchnorm(model, x_tr, self.batch_size)
         self.model_ = model.eval()
         self.n_classes_ = n_classes
         self.classes_ = list(classes) if classes is not None else [str(c) for c in range(n_classes)]

@@ -37,7 +37,7 @@ from .svm import SVMClassifier
 from .thresholding import IntensityThresholder
 
 __all__ = ["EvalSetup", "evaluate", "cross_validate", "library_loo_predictions", "group_ids", "describe_cells", "write_outputs", "markdown_table", "ALL_METHODS",
-           "REQUIRED_METHODS"]
+           "REQUIRED_METHODS", "CALIBRATED_METHODS", "method_probas", "validation_folds", "calibration_summary"]
 
 #: Methods whose names outside checks read from metrics.json.
 REQUIRED_METHODS = ("nn", "knn", "knn_it_fixed", "knn_it_adaptive", "svm")
@@ -337,6 +337,8 @@ def _calibrate_split(train_n, test_n, d_tr, d_te, setup: EvalSetup, seed: int, p
     from .calibration import make_calibrator
 
     n_classes = len(setup.classes)
+    if len(set(train_n.groups)) < 2 and train_n.sols is None:
+        return  # nothing to hold out: no calibration for this split
     parts: dict = {}
     for fit_i, val_i in validation_folds(train_n, seed, setup.extra.get("_val_by", "scene")):
         fi, vi = torch.as_tensor(fit_i), torch.as_tensor(val_i)
@@ -518,6 +520,7 @@ def evaluate(train, setup: EvalSetup, test=None, folds: int = 5, seed: int = 0, 
                          "flops_per_cell": timings["cnn_flops_per_cell"]}
     if probas:
         result["calibration"] = calibration_summary(probas, setup)
+        result["calibration_groups"] = setup.extra.get("_val_by")
     result.update({k: v for k, v in setup.extra.items() if not k.startswith("_")})
     return result
 

@@ -1,7 +1,10 @@
 """Choosing k by grouped cross-validation (the thesis's future work).
 
 Cells of one panorama share light and place, so folds are made of whole
-groups (scenes): :func:`grouped_folds` uses scikit-learn's
+groups (scenes); neighbouring sols share light, season and site too, so
+:func:`sol_split` (train on earlier sols, test on later) and
+:func:`sol_range_folds` (contiguous sol ranges as folds) split by time, the
+way a library is used. Otherwise :func:`grouped_folds` uses scikit-learn's
 ``StratifiedGroupKFold`` (every scene in exactly one test fold, class shares
 kept as even as the scenes allow). :func:`select_k` scores every candidate
 k from one neighbour search per fold (the k nearest for the largest k hold
@@ -124,8 +127,8 @@ def sol_range_folds(sols: Sequence[int], n_splits: int = 5):
     quantiles ``j / n_splits``; a sol is never split).
 
     Returns:
-        ``[(train_index, test_index)]`` plus, as the attribute-free second
-        value, the ``[(first_sol, last_sol)]`` of each range.
+        ``(folds, ranges)``: ``[(train_index, test_index)]`` and the
+        ``[(first_sol, last_sol)]`` of each fold's test range.
 
     Raises:
         SolSplitError: fewer distinct sols than folds.

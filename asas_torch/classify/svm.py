@@ -7,7 +7,8 @@ balanced class weights (the thesis scores the per-class average), and exposes
 the same ``fit`` / ``predict`` / ``predict_proba`` / ``predict_with_confidence``
 as :class:`~asas_torch.classify.knn.KNNClassifier`. ``predict_proba`` is a
 softmax of the one-vs-rest decision values: a ranking score, not a calibrated
-probability (Platt scaling would refit the SVM five times).
+probability (Platt scaling would refit the SVM five times); ``asas eval``
+calibrates it on grouped validation folds (:mod:`.calibration`).
 """
 
 from __future__ import annotations
@@ -32,9 +33,12 @@ class SVMClassifier:
     """Standardised multi-class SVM (scikit-learn estimator style).
 
     Args:
-        kernel: ``"linear"`` (default, chosen by grouped CV on the Mars
-            cells; docs/results/sweep_defaults.md), ``"rbf"`` or ``"poly"``.
-        C: regularisation (default 3, same sweep).
+        kernel: ``"linear"`` (the panorama-grouped sweep's choice,
+            docs/results/sweep_defaults.md), ``"rbf"`` or ``"poly"``. The
+            config default (``classifier.svm_kernel``) is ``"rbf"`` with
+            C = 1, re-chosen on leave-sol-range-out CV
+            (docs/results/sweep_defaults_sol_range.md).
+        C: regularisation (default 3, the panorama sweep).
         gamma: RBF/poly width (scikit-learn's ``"scale"`` by default).
         class_weight: ``"balanced"`` or None.
 

@@ -14,9 +14,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--train", required=True, metavar="CELLS_DIR", help="labelled cells <root>/<class>/*.png")
     p.add_argument("--test", metavar="CELLS_DIR", help="held-out cells (default: cross-validate --train)")
     p.add_argument("--folds", type=int, default=5, help="grouped folds without --test (default 5)")
-    p.add_argument("--group-by", default="scene", choices=["scene"],
-                   help="grouping for the folds: the manifest's scene column (or the file-name scene)")
-    p.add_argument("--descriptor", choices=["hog", "gist", "textons"], help="descriptor (default: the config's)")
+    p.add_argument("--group-by", default="scene", choices=["scene", "sol-range"],
+                   help="grouping for the folds: the manifest's scene column (or the file-name scene), or "
+                        "sol-range: --folds contiguous sol ranges of about equal cell counts")
+    p.add_argument("--split", choices=["sol"],
+                   help="sol: one split of --train, earlier sols train, later sols test (instead of folds)")
+    p.add_argument("--sol-cut", type=int, help="first test sol of --split sol (default: the boundary nearest "
+                                               "a 30%% test share that keeps every class on both sides)")
+    p.add_argument("--calibration", choices=["none", "temperature", "isotonic"],
+                   help="calibrate predict_proba on grouped inner validation folds; writes ECE (15 equal-width "
+                        "bins), reliability_<method>.png, coverage_accuracy.png/.csv, calibration.md "
+                        "(default: the config's classifier.calibration)")
+    p.add_argument("--descriptor", choices=["hog", "gist", "textons", "fused"],
+                   help="descriptor (default: the config's; fused: descriptor.parts)")
     p.add_argument("--classes", help="comma-separated classes (default: the config's); other folders are ignored")
     p.add_argument("--methods", help="comma-separated subset of: nn,knn,knn_it_fixed,knn_it_adaptive,svm,"
                                      "knn_cv,svm_it_adaptive,cnn (default: the first five; cnn is the "
@@ -89,8 +99,15 @@ def run(args: argparse.Namespace) -> int:
         svm_kernel=cfg.classifier.svm_kernel, svm_C=cfg.classifier.svm_C, methods=methods,
         chunk_size=dcfg.chunk_size, descriptor_name=dcfg.name, adaptive_rule=cfg.classifier.adaptive_rule,
         homogeneous=dcfg.name in ("hog", "gist"), cnn_epochs=args.cnn_epochs,
+        calibration=args.calibration or cfg.classifier.calibration,
     )
-    metrics = evaluate(train, setup, test=test, folds=args.folds, seed=args.seed)
+    if (args.split or args.group_by == "sol-range") and args.test:
+        raise CLIError("--split sol / --group-by sol-range split --train; they cannot be used with --test")
+    try:
+        metrics = evaluate(train, setup, test=test, folds=args.folds, seed=args.seed, group_by=args.group_by,
+                           split=args.split, sol_cut=args.sol_cut)
+    except ValueError as exc:  # a sol split the cells cannot give (no sols, a class on one side)
+        raise CLIError(f"asas eval: {exc}") from None
     out = write_outputs(metrics, args.out, to_dict(cfg))
     print((out / "table.md").read_text())
     print(f"asas eval: wrote {out / 'metrics.json'}, table.md, confusion_*.png, tensorboard/")

@@ -175,7 +175,7 @@ def _replay(args) -> int:
     from asas_torch.traffic.replay import replay, write_history
     from asas_torch.viz.traffic import plot_slip_vs_slope, plot_thresholds
 
-    from asas_torch.traffic.names import terrain_path
+    from asas_torch.names import terrain_path
 
     out = output_folder(args.out)
     model = _load_prior(args)

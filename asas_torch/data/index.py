@@ -85,6 +85,8 @@ from typing import Any, Sequence
 import numpy as np
 import pyarrow as pa
 
+from asas_torch.atomic import fsync_dir, temp_path
+
 from asas_torch.data.discover import find_images
 from asas_torch.data.readers import PDS_SUFFIXES
 
@@ -313,13 +315,16 @@ def write_index(table: pa.Table, path: str | Path) -> Path:
 
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp = temp_path(path)
     try:
         pq.write_table(table, tmp)
+        with open(tmp, "rb+") as fh:
+            os.fsync(fh.fileno())
         os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
+    fsync_dir(path.parent)
     return path
 
 

@@ -12,6 +12,7 @@ from pathlib import Path
 import torch
 
 from ._base import Descriptor
+from .fused import Fused
 from .gist import GIST
 from .hog import HOG
 from .textons import Textons
@@ -19,7 +20,7 @@ from .textons import Textons
 __all__ = ["DESCRIPTORS", "register_descriptor", "build_descriptor", "describe"]
 
 #: name -> class with ``from_config(DescriptorConfig)``.
-DESCRIPTORS: dict[str, type[Descriptor]] = {"hog": HOG, "gist": GIST, "textons": Textons}
+DESCRIPTORS: dict[str, type[Descriptor]] = {"hog": HOG, "gist": GIST, "textons": Textons, "fused": Fused}
 
 
 def register_descriptor(name: str, cls: type[Descriptor]) -> None:

@@ -3,7 +3,8 @@
 FIFO queues of slip, sinkage and roughness per terrain and slope bin, the
 trafficability model computed from them (risk levels, the fixed-intercept
 cubic fit, cross-terrain extrapolation, high-slip detection), checksummed
-persistence with a journal, and a terramechanics slip simulator.
+persistence with a journal of all-or-nothing batches, one writer per file,
+idempotent log ingest (:mod:`asas_torch.traffic.ingest`), and a terramechanics slip simulator.
 """
 
 from asas_torch.traffic.model import (
@@ -13,7 +14,7 @@ from asas_torch.traffic.model import (
     TrafficabilityModel,
     TrafficInputError,
 )
-from asas_torch.traffic.persistence import ModelFileError
+from asas_torch.traffic.persistence import LogRecord, ModelFileError, ModelLockedError
 from asas_torch.traffic.risk import LEVELS, SOURCES, RiskRules
 
 __all__ = [
@@ -23,6 +24,8 @@ __all__ = [
     "IngestReport",
     "TrafficInputError",
     "ModelFileError",
+    "ModelLockedError",
+    "LogRecord",
     "RiskRules",
     "LEVELS",
     "SOURCES",

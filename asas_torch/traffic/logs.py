@@ -94,7 +94,7 @@ def read_log(
         FileNotFoundError, LogError: when the file or its header is unusable
         (a row that is not UTF-8 text is a bad row, reported by line).
     """
-    from asas_torch.traffic.names import check_terrain_name
+    from asas_torch.names import check_terrain_name
 
     path = Path(path)
     if data is None:

@@ -264,7 +264,7 @@ class TrafficabilityModel:
 
     @staticmethod
     def _check_terrain_name(name: Any, names: Sequence[str]) -> None:
-        from asas_torch.traffic.names import check_terrain_name
+        from asas_torch.names import check_terrain_name
 
         check_terrain_name(name)
         if name in names:
@@ -415,11 +415,12 @@ class TrafficabilityModel:
             import dataclasses
 
             source = dataclasses.replace(source, samples=int(t_idx.size))
-        if t_idx.size or source is not None:
+        if t_idx.size or source is not None or skipped:
             self._journal_write(
                 [("add", self.terrains[ti], pi, si, ki, ri) for ti, pi, si, ki, ri in zip(t_idx.tolist(), p.tolist(), s.tolist(), k.tolist(), r.tolist())],
                 source=source,
                 batch=True,
+                skipped=dict(skipped),
             )
         if source is not None:
             self.ingested_.append(source)
@@ -838,9 +839,10 @@ class TrafficabilityModel:
         return model_from_text(model_to_text(self), "<copy>")
 
     # ------------------------------------------------------------ persistence
-    def _journal_write(self, ops: list[tuple], source: Any = None, batch: bool = False) -> None:
+    def _journal_write(self, ops: list[tuple], source: Any = None, batch: bool = False,
+                       skipped: dict | None = None) -> None:
         if self._journal is not None:
-            self._journal.append(ops, self, source=source, batch=batch)
+            self._journal.append(ops, self, source=source, batch=batch, skipped=skipped)
         else:
             self.seq_ += len(ops) + (2 if batch or source is not None else 0)
 

@@ -36,6 +36,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from asas_torch.atomic import atomic_write_bytes
 from asas_torch.traffic.queues import METRICS, N_BINS
 
 __all__ = [
@@ -319,16 +320,19 @@ class Journal:
             raise ModelFileError(f"{self.path}: the journal is not a file (a folder?); refusing to use it")
         self._fh = open(self.path, "ab")
 
-    def append(self, ops: list[tuple], model, source: "LogRecord | None" = None, batch: bool = False) -> None:
+    def append(self, ops: list[tuple], model, source: "LogRecord | None" = None, batch: bool = False,
+               skipped: dict | None = None) -> None:
         """Write ``ops`` (fsynced with ``fsync``) and advance ``model.seq_``.
 
         With ``batch`` (or a ``source``), the ops are framed as one unit:
-        ``begin <n> <source fields or ->``, the ops, ``commit``.
+        ``begin <n> <source fields or ->``, the ops, ``commit <n>
+        [<reason>:<count> ...]`` (the samples the batch skipped by rule).
         """
         seq = model.seq_
         if batch or source is not None:
             src = source.fields() if source is not None else ["-"]
-            ops = [("begin", len(ops), *src), *ops, ("commit", len(ops))]
+            counts = [f"{k.replace(' ', '_')}:{v}" for k, v in sorted((skipped or {}).items()) if v]
+            ops = [("begin", len(ops), *src), *ops, ("commit", len(ops), *counts)]
         data = "".join(_encode_op(seq + i + 1, op) for i, op in enumerate(ops)).encode()
         self._fh.write(data)
         self._fh.flush()
@@ -436,6 +440,12 @@ def _replay(model, entries, source: Path) -> int:
                         _apply(model, k, a, source)
             except (TrafficInputError, ValueError, IndexError) as exc:
                 raise ModelFileError(f"{source}: journal batch ending at entry {seq} cannot be applied ({exc})") from None
+            for item in args[1:]:
+                reason, _, count = item.rpartition(":")
+                try:
+                    model.skipped_[reason.replace("_", " ")] += int(count)
+                except ValueError:
+                    raise ModelFileError(f"{source}: journal entry {seq}: bad skip count {item!r}") from None
             if len(begin) == 5:
                 model.ingested_.append(LogRecord.parse(begin[1:], f"{source} entry {seq - len(ops) - 1}"))
             model.seq_ = seq
@@ -455,19 +465,6 @@ def _replay(model, entries, source: Path) -> int:
 
 
 # ---------------------------------------------------------------- save/load
-def _fsync_dir(folder: Path) -> None:
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
 def save_model(model, path, bind: bool = True, lock_timeout: float | None = None) -> Path:
     """Write ``model`` atomically to ``path`` and (``bind``) journal every
     later update next to it; ``bind=False`` writes a snapshot only.
@@ -493,13 +490,7 @@ def save_model(model, path, bind: bool = True, lock_timeout: float | None = None
         raise ModelFileError(f"{jpath}: the journal is not a file (a folder?); refusing to use it")
     path.parent.mkdir(parents=True, exist_ok=True)
     data = model_to_text(model, journal=bind or bound_here).encode()
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
-    _fsync_dir(path.parent)
+    atomic_write_bytes(path, data)
     if not bind:
         return path
     # The file now holds every operation up to seq_; the journal restarts.
