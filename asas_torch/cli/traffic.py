@@ -128,18 +128,35 @@ def _ingest(args) -> int:
 def _predict(args) -> int:
     from asas_torch.traffic import TrafficabilityModel
 
+    from asas_torch.traffic.uncertainty import bin_interval
+
     model = TrafficabilityModel.load(args.model, bind=False)
     p = model.predict(args.terrain, args.slope)
+    iv = bin_interval(model, args.terrain, args.slope) if abs(args.slope) <= 45 else None
     if args.json:
         from dataclasses import asdict
 
-        print(json.dumps({k: (None if isinstance(v, float) and v != v else v) for k, v in asdict(p).items()}))
+        out = asdict(p)
+        if iv is not None:
+            out["interval"] = asdict(iv)
+
+        def clean(d):
+            return {k: clean(v) if isinstance(v, dict) else (None if isinstance(v, float) and v != v else v)
+                    for k, v in d.items()}
+
+        print(json.dumps(clean(out)))
     else:
         print(
             f"{p.terrain} at {p.slope:g} deg: risk {p.risk_level} ({p.source}); expected slip {p.expected_slip:.1%}, "
             f"max {p.max_slip:.1%}; risk factor {p.risk_factor:.0%} ({p.n_high_slip}/{p.samples} over 20%); "
             f"expected sinkage {p.expected_sinkage:.1f} mm"
         )
+        if iv is not None and iv.thin:
+            slip = ("" if iv.expected_slip_low != iv.expected_slip_low else
+                    f", mean slip of its samples {iv.expected_slip:.1%} [{iv.expected_slip_low:.1%}, "
+                    f"{iv.expected_slip_high:.1%}]")
+            print(f"  thin bin ({iv.samples} samples, fewer than the reliable {model.rules.reliable_fraction:g} x N): "
+                  f"risk factor 95% interval [{iv.risk_factor_low:.0%}, {iv.risk_factor_high:.0%}] (Wilson){slip}")
     return 0
 
 

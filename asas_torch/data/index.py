@@ -86,7 +86,6 @@ import numpy as np
 import pyarrow as pa
 
 from asas_torch.atomic import fsync_dir, temp_path
-
 from asas_torch.data.discover import find_images
 from asas_torch.data.readers import PDS_SUFFIXES
 
