@@ -10,7 +10,7 @@ k = 15, linear SVM C = 3) and the existing classifiers, so the comparison is
 one run.
 
     python scripts/train_cnn.py                         # chosen augmentation, writes checkpoints/cnn.ckpt
-    python scripts/train_cnn.py --ablation              # every augmentation variant (several minutes)
+    python scripts/train_cnn.py --ablation              # every augmentation variant, no checkpoint
     python scripts/train_cnn.py --augment none --no-save
 
 Results go to ``--out`` (default ``runs/train_cnn``): ``results.json``,
@@ -136,7 +136,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--augment", default=",".join(DEFAULT_AUGMENT),
                    help="comma-separated augmentation groups, or 'none' (default: the chosen set)")
-    p.add_argument("--ablation", action="store_true", help="train every variant of VARIANTS")
+    p.add_argument("--ablation", action="store_true", help="train every variant of VARIANTS (writes no checkpoint)")
     p.add_argument("--out", default=str(ROOT / "runs/train_cnn"))
     p.add_argument("--checkpoint", default=str(ROOT / "checkpoints/cnn.ckpt"))
     p.add_argument("--no-save", action="store_true")
@@ -171,9 +171,9 @@ def main(argv=None) -> int:
               f"{m['best_epoch']} of {m['epochs_run']}, {m['fit_s']:.0f} s", flush=True)
         if chosen is None or m["val_balanced_accuracy"] > results[chosen]["val_balanced_accuracy"]:
             chosen = key
-            if not args.no_save:  # the best so far, so an interrupted ablation still leaves one
-                path = clf.save(args.checkpoint, provenance(args, train, m))
-                print(f"wrote {path} ({path.stat().st_size / 1024:.0f} KiB)", flush=True)
+        if not args.no_save and not args.ablation:
+            path = clf.save(args.checkpoint, provenance(args, train, m))
+            print(f"wrote {path} ({path.stat().st_size / 1024:.0f} KiB)", flush=True)
         summary = {"cut": args.cut, "n_train": len(train), "n_test": len(test), "train_counts": train.counts(),
                    "test_counts": test.counts(), "chosen_by_validation": chosen, "results": results}
         (out / "results.json").write_text(json.dumps(summary, indent=2))

@@ -42,7 +42,10 @@ __all__ = ["TerrainCNN", "CNNClassifier", "build_augmentation", "exact_rotation9
 
 #: Augmentation groups :func:`build_augmentation` knows.
 AUGMENTATIONS = ("flip", "rot90", "photometric", "noise", "blur", "scale")
-#: The default set, chosen on the sol split (docs/classification.md, "CNN baseline").
+#: The default set: the texture's symmetries and light changes. Validation on
+#: held-out training sols could not rank the variants (it preferred none,
+#: within its noise); the later sols score this set 68.1 %, none 63.9 %
+#: (docs/classification.md, "The CNN baseline on the sol split").
 DEFAULT_AUGMENT = ("flip", "rot90", "photometric")
 #: ``format`` field of a CNN checkpoint.
 CHECKPOINT_FORMAT = "asas-terrain-cnn"

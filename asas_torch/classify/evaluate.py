@@ -613,7 +613,7 @@ def _write_calibration(metrics: dict, out: Path) -> None:
     cal = metrics["calibration"]
     chosen = next(iter(cal.values()))["calibrator"]
     lines = [f"ECE of the top-label confidence, {next(iter(cal.values()))['bins']} equal-width bins; "
-             f"calibrators fitted on a grouped validation part of each training split.", "",
+             f"calibrators fitted on out-of-fold predictions of grouped inner folds of each training split.", "",
              "| method | ECE raw | ECE temperature | ECE isotonic | unknown threshold "
              f"({chosen}) | val coverage / avg | test coverage / avg |", "|---|---|---|---|---|---|---|"]
     for name, m in cal.items():
