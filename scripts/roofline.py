@@ -270,6 +270,26 @@ def report(rows, peak, bw, e2e, env) -> str:
                          f"{p['cells_per_s']:,.0f} cells/s, {100 * p['ratio_to_read']:.0f} % of the parallel read rate")
         lines += ["", "Reading bounds the archive: per cell, decoding a PNG costs more than HOG and k-NN together "
                   "(the stage table above), so the end-to-end rate follows the read rate, not the descriptor's."]
+    lines += [
+        "",
+        "## Where the rest of the time goes",
+        "",
+        "- **HOG**: its FLOPs are the resize GEMMs (each scale a 50-row product, `m x 50 @ 50 x 50 @ 50 x m`); "
+        "GEMMs this small run far below the 2048x2048 peak (packing and edge handling dominate). Measured per cell "
+        "(docs/descriptors.md): about 3 us of resize GEMMs, 2.6 us of the fused gradient/binning kernel, under 1 us "
+        "of the rest. A banded resize (5x fewer multiply-adds) or all scales in one cache-resident pass are the "
+        "ways up (issue 15).",
+        "- **GIST**: the separable Gabor path is GEMM-shaped and gets the largest share of the peak; the rest is the "
+        "complex magnitude and the per-filter means, passes over full-size responses.",
+        "- **Textons**: the FLOPs are FFTs (counted as 5 n log2 n), which run at a small fraction of a GEMM's rate; "
+        "per-cell FFTs of 64x64 padded cells also pay planning and padding per cell. Overlap-save FFTs of whole "
+        "tiles or separable filters are the ways up (issue 15).",
+        "- **k-NN**: the distances are a 32-deep GEMM (skinny, so below peak), then the selection pass reads every "
+        "distance once: at 8 FLOP per byte the stage sits left of the machine balance, in the memory-bound part of "
+        "the roof.",
+        "- **Reading**: PNG decoding (zlib inflate and un-filtering) and PDS label parsing (pure Python in pdr, "
+        "about 8 ms of a 16 ms read) are neither FLOP- nor bandwidth-bound; they bound the archive end to end.",
+    ]
     lines += ["", "![roofline](images/roofline.png)", ""]
     return "\n".join(lines)
 
