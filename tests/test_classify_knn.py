@@ -78,7 +78,7 @@ class TestSmallestKGrouped:
 
     @pytest.mark.parametrize("n_groups,m,k", [(50, 8, 25), (25, 4, 25), (40, 1, 3), (7, 30, 1)])
     def test_equals_topk(self, n_groups, m, k):
-        from asas_torch.descriptors._cpu_kernels import smallest_k_grouped
+        from asas_torch.kernels import smallest_k_grouped
 
         g = torch.Generator().manual_seed(n_groups * m + k)
         d = torch.randn(90, n_groups * m, generator=g)
@@ -88,7 +88,7 @@ class TestSmallestKGrouped:
         assert torch.equal(vals, ref_v) and torch.equal(idx, ref_i)
 
     def test_ties_go_to_the_lower_column(self):
-        from asas_torch.descriptors._cpu_kernels import smallest_k_grouped
+        from asas_torch.kernels import smallest_k_grouped
 
         g = torch.Generator().manual_seed(1)
         d = torch.randint(0, 5, (60, 200), generator=g).float()
@@ -98,7 +98,7 @@ class TestSmallestKGrouped:
         assert torch.equal(vals, ref_v[:, :12]) and torch.equal(idx, ref_i[:, :12])
 
     def test_serial_equals_parallel(self):
-        from asas_torch.descriptors._cpu_kernels import smallest_k_grouped
+        from asas_torch.kernels import smallest_k_grouped
 
         d = torch.rand(100, 600, generator=torch.Generator().manual_seed(2))
         gm = d.view(100, 20, 30).amin(1)
@@ -113,7 +113,7 @@ class TestSmallestKGrouped:
         assert torch.equal(one[0], two[0]) and torch.equal(one[1], two[1])
 
     def test_bad_shapes_are_refused(self):
-        from asas_torch.descriptors._cpu_kernels import smallest_k_grouped
+        from asas_torch.kernels import smallest_k_grouped
 
         with pytest.raises(ValueError, match="do not fit"):
             smallest_k_grouped(torch.rand(4, 10), torch.rand(4, 3), 2)

@@ -119,7 +119,7 @@ class TestHOGReference:
 
 def orientation_sums(img, n):
     """One scale through the fused kernel: ``(B, m, n)`` -> ``(B, n)``."""
-    from asas_torch.descriptors._cpu_kernels import hog_histograms
+    from asas_torch.kernels import hog_histograms
 
     return hog_histograms((img,), n, (1.0,))[:, 0]
 
@@ -140,7 +140,7 @@ class TestHOGKernel:
             assert rel_err(a32.numpy(), b32.numpy()) < 1e-5
 
     def test_several_scales_in_one_call(self):
-        from asas_torch.descriptors._cpu_kernels import hog_histograms
+        from asas_torch.kernels import hog_histograms
 
         imgs = [torch.rand(40, 50, 50), torch.rand(40, 12, 12), torch.rand(40, 8, 3)]
         out = hog_histograms(imgs, 8, [0.5, 1.0, 2.0])

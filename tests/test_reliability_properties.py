@@ -87,9 +87,20 @@ def test_save_load_round_trip_of_random_models(tmp_path_factory, ups, n, extra):
     model.save(path)
     model.close()
     back = TrafficabilityModel.load(path, bind=False)
-    assert model_to_text(back) == model_to_text(model)
+    assert model_to_text(back) == model_to_text(model)  # every stored sample, exactly
     for t in model.terrains:
-        np.testing.assert_equal(back.table(t), model.table(t))  # NaN where no data, on both sides
+        # The statistics derived from those samples: the reloaded queues sit at
+        # other ring-buffer slots, so sums and maxima run in another order and
+        # may differ in the last bit (hypothesis found 16.035989216086627 vs
+        # ...623); counts and levels are exact. NaN where no data, on both sides.
+        got, want = back.table(t), model.table(t)
+        assert got.keys() == want.keys()
+        for key in want:
+            g, w = np.asarray(got[key]), np.asarray(want[key])
+            if w.dtype.kind == "f":
+                np.testing.assert_allclose(g, w, rtol=1e-12, atol=1e-12, equal_nan=True, err_msg=key)
+            else:
+                np.testing.assert_array_equal(g, w, err_msg=key)
 
 
 @SETTINGS

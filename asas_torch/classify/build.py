@@ -62,11 +62,11 @@ def build_library(cells_dir: str | Path, classes=None, descriptor_config: Any = 
     """Load ``cells_dir`` (``<root>/<class>/*.png`` [+ manifest.csv]) and build
     a library; provenance records the folder, the classes, and the manifest's
     SHA-256 when there is one."""
-    from asas_torch.data.cells import _find_manifest, load_cell_folder
+    from asas_torch.data.cells import find_manifest, load_cell_folder
 
     root = Path(cells_dir)
     labelled = load_cell_folder(root, classes=classes, progress=progress)
-    manifest = _find_manifest(root, "auto")
+    manifest = find_manifest(root, "auto")
     prov = {
         "cells_dir": "/".join(p for p in root.parts[-3:] if p != root.anchor) if root.is_absolute() else root.as_posix(),
         "classes": list(labelled.classes),

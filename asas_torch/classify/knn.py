@@ -16,7 +16,7 @@ smallest minima are the only ones that can hold any of the ``k`` nearest
 neighbours (an element smaller than the k-th smallest group minimum lies in a
 group whose minimum is smaller still). ``topk`` then runs over those ``k``
 groups only. On the CPU the second stage is one compiled pass per row
-(:func:`~asas_torch.descriptors._cpu_kernels.smallest_k_grouped`: the bound
+(:func:`~asas_torch.kernels.smallest_k_grouped`: the bound
 by quickselect over the group minima, then only the groups under it), over
 blocks of at most 512 queries so that a block's distances stay in cache.
 With ``exact=True`` the winners' distances are recomputed
@@ -32,7 +32,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from asas_torch.descriptors._checks import fused_cpu
+from asas_torch.kernels import fused_cpu
 
 __all__ = ["knn_search", "vote", "KNNClassifier", "loo_neighbors"]
 
@@ -135,7 +135,7 @@ def knn_search(
     lib_aug[dim, :n] = sq
     fused = layout is not None and fused_cpu(queries) and fused_cpu(library)
     if fused:  # imported here: Numba costs 0.3 s and 100 MB to load, so only when used
-        from asas_torch.descriptors._cpu_kernels import smallest_k_grouped
+        from asas_torch.kernels import smallest_k_grouped
     rows = min(chunk_size, m_rows, _FUSED_ROWS) if fused else min(chunk_size, m_rows)
     buf = torch.empty(rows, width, dtype=torch.float32)
     q_aug = torch.ones(rows, dim + 1, dtype=torch.float32)

@@ -36,6 +36,7 @@ __all__ = [
     "group_from_filename",
     "sol_from_filename",
     "CellFolderError",
+    "find_manifest",
 ]
 
 #: Mars cell names: ``ms_<sol>_<n>_x<XXXX>_y<YYYY>_s<size>.png``.
@@ -111,7 +112,10 @@ def sol_from_filename(name: str) -> int | None:
     return int(m.group(1)) if m else None
 
 
-def _find_manifest(root: Path, manifest) -> Path | None:
+def find_manifest(root: Path, manifest) -> Path | None:
+    """The manifest of a cell folder: ``manifest="auto"`` looks for
+    ``manifest.csv`` in the folder and its parent; a path is taken as given
+    (an error naming it if missing); None / False / "none": no manifest."""
     if manifest is None or manifest is False or manifest == "none":
         return None
     if manifest == "auto":
@@ -234,7 +238,7 @@ def load_cell_folder(
             )
     cells = torch.from_numpy(np.stack(arrays)[:, None])
 
-    mpath = _find_manifest(root, manifest)
+    mpath = find_manifest(root, manifest)
     scenes = _read_manifest(mpath) if mpath is not None else {}
     groups = [scenes.get(os.path.normpath(os.path.abspath(p))) or group_from_filename(p.name) for p in files]
     sol_map = _read_manifest(mpath, "sol") if mpath is not None else {}

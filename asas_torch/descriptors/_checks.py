@@ -6,7 +6,7 @@ from collections.abc import Iterable
 
 import torch
 
-__all__ = ["DescriptorInputError", "NotFittedError", "check_cells", "check_option", "check_scales", "fused_cpu"]
+__all__ = ["DescriptorInputError", "NotFittedError", "check_cells", "check_option", "check_scales"]
 
 
 class DescriptorInputError(ValueError):
@@ -70,10 +70,3 @@ def check_cells(cells, min_size: int = 1, what: str = "descriptor") -> torch.Ten
 
 class NotFittedError(ValueError, AttributeError):
     """A descriptor that learns from data (Textons) was used before ``fit``."""
-
-
-def fused_cpu(t: torch.Tensor) -> bool:
-    """Whether ``t`` takes the fused CPU kernels of :mod:`._cpu_kernels`: on
-    the CPU and not tracked by autograd. Everything else takes the torch ops,
-    which stay the definition (any device, differentiable)."""
-    return t.device.type == "cpu" and not (torch.is_grad_enabled() and t.requires_grad)

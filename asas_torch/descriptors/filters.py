@@ -289,7 +289,7 @@ def correlate_fft_packed(x: torch.Tensor, bank: FFTBank, padded: bool = False) -
         the padded height and ``rows`` the slice of it that holds the ``h``
         output rows. For a real bank, real kernel ``q`` is the real (even
         ``q``) or imaginary (odd ``q``) part of channel ``q // 2``. Fused
-        consumers (:mod:`._cpu_kernels`) read it in place, without the copy
+        consumers (:mod:`asas_torch.kernels`) read it in place, without the copy
         that unpacking costs.
     """
     r = bank.radius

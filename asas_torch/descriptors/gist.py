@@ -11,7 +11,9 @@ import numpy as np
 import torch
 
 from ._base import Descriptor
-from ._checks import check_cells, check_option, check_scales, fused_cpu
+from asas_torch.kernels import fused_cpu
+
+from ._checks import check_cells, check_option, check_scales
 from .filters import DIRECT_MAX_KERNEL, FFTBank, correlate_direct, correlate_fft, correlation_matrix, fft_bank_for, gabor_bank
 from .rotation import RI_MODES, rotate_invariant
 
@@ -118,11 +120,11 @@ def _recombined_mean_abs(prod: torch.Tensor, bs: int, h: int, w: int, n: int, pa
 
     Orientation ``u`` is ``(Cr Yr - Ci Yi) + i (Ci Yr + Cr Yi)`` and its
     partner ``n - u`` is ``(Cr Yr + Ci Yi) + i (Ci Yr - Cr Yi)``. On the CPU
-    (without autograd) one fused pass (:mod:`._cpu_kernels`); elsewhere
+    (without autograd) one fused pass (:mod:`asas_torch.kernels`); elsewhere
     torch ops (:func:`_recombined_mean_abs_torch`).
     """
     if fused_cpu(prod):
-        from ._cpu_kernels import gabor_mean_magnitudes
+        from asas_torch.kernels import gabor_mean_magnitudes
 
         return gabor_mean_magnitudes(prod, bs, w, n)
     return _recombined_mean_abs_torch(prod, bs, h, w, n, pairs)

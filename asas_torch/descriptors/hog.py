@@ -14,7 +14,9 @@ import torch
 import torch.nn.functional as F
 
 from ._base import Descriptor
-from ._checks import check_cells, check_option, check_scales, fused_cpu
+from asas_torch.kernels import fused_cpu
+
+from ._checks import check_cells, check_option, check_scales
 from .filters import resize_matrix
 from .rotation import RI_MODES, rotate_invariant
 
@@ -86,7 +88,7 @@ def _hog_block(x, rows, cols_all, widths, identity, n_orientations, magnitude):
             k += 1
     factors = [1.0 / (s.shape[1] * s.shape[2]) if magnitude == "mean" else 1.0 for s in smalls]
     if fused_cpu(x):
-        from ._cpu_kernels import hog_histograms
+        from asas_torch.kernels import hog_histograms
 
         out = hog_histograms(smalls, n_orientations, factors)  # every scale in one call
     else:

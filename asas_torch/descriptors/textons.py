@@ -10,7 +10,9 @@ from __future__ import annotations
 import torch
 
 from ._base import Descriptor
-from ._checks import NotFittedError, check_cells, check_option, check_scales, fused_cpu
+from asas_torch.kernels import fused_cpu
+
+from ._checks import NotFittedError, check_cells, check_option, check_scales
 from .filters import MR8_SUPPORT, FFTBank, correlate_direct, correlate_fft, correlate_fft_packed, fft_bank_for, mr8_bank
 
 __all__ = ["MR8", "mr8_responses", "TextonDictionary", "Textons", "texton_histogram"]
@@ -279,9 +281,9 @@ class Textons(Descriptor):
     def _describe_fused(self, cells):
         """CPU: the FFT filtering in torch, then the MR8 maxima, the nearest
         texton and the histogram in one pass over the packed filter outputs
-        (:func:`._cpu_kernels.mr8_texton_histograms`), with no unpacked
+        (:func:`asas_torch.kernels.mr8_texton_histograms`), with no unpacked
         ``(B, 38, h, w)`` or ``(B, 8, h, w)`` responses in memory."""
-        from ._cpu_kernels import mr8_texton_histograms
+        from asas_torch.kernels import mr8_texton_histograms
 
         h, w = cells.shape[-2:]
         fb = self.mr8.bank(h, w)

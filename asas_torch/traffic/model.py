@@ -140,7 +140,7 @@ def _check_number(name: str, value: Any, row: int | None = None) -> float:
     v = float(value)
     if not math.isfinite(v):
         raise TrafficInputError(f"{where}: must be finite, got {v!r}")
-    return v
+    return v + 0.0  # -0.0 -> 0.0: a reading has no sign of zero
 
 
 def _as_float_array(name: str, value: Any, n: int | None) -> np.ndarray:
@@ -162,7 +162,7 @@ def _as_float_array(name: str, value: Any, n: int | None) -> np.ndarray:
     if bad.any():
         i = int(np.argmax(bad))
         raise TrafficInputError(f"{name} (row {i}): must be finite, got {arr[i]!r}")
-    return arr
+    return arr + 0.0  # -0.0 -> 0.0, as for single values
 
 
 class TrafficabilityModel:

@@ -1,0 +1,55 @@
+"""Fused CPU kernels (Numba): the per-pixel stages that follow the filtering
+of the descriptors, and the k-NN selection, as one compiled pass each.
+
+This is the public interface; the kernels live in :mod:`.cpu`, which is
+imported (and Numba with it) only when a kernel is first called, so
+``import asas_torch`` stays light. :func:`fused_cpu` says whether a tensor
+takes them: on the CPU and not tracked by autograd; everything else takes
+the torch ops, which stay the definition (any device, differentiable), and
+the tests check the kernels against them (docs/descriptors.md).
+
+- :func:`hog_histograms`: HOG gradients, magnitudes and binning.
+- :func:`gabor_mean_magnitudes`: GIST's recombination of separable Gabor responses.
+- :func:`mr8_texton_histograms`: MR8 maxima, nearest texton and counts.
+- :func:`smallest_k_grouped`: the second stage of the exact top-k of the k-NN.
+"""
+
+from __future__ import annotations
+
+import torch
+
+__all__ = ["fused_cpu", "hog_histograms", "gabor_mean_magnitudes", "mr8_texton_histograms", "smallest_k_grouped"]
+
+
+def fused_cpu(t: torch.Tensor) -> bool:
+    """Whether ``t`` takes the fused CPU kernels: on the CPU and not tracked
+    by autograd."""
+    return t.device.type == "cpu" and not (torch.is_grad_enabled() and t.requires_grad)
+
+
+def hog_histograms(*args, **kwargs):
+    """See :func:`asas_torch.kernels.cpu.hog_histograms`."""
+    from .cpu import hog_histograms as kernel
+
+    return kernel(*args, **kwargs)
+
+
+def gabor_mean_magnitudes(*args, **kwargs):
+    """See :func:`asas_torch.kernels.cpu.gabor_mean_magnitudes`."""
+    from .cpu import gabor_mean_magnitudes as kernel
+
+    return kernel(*args, **kwargs)
+
+
+def mr8_texton_histograms(*args, **kwargs):
+    """See :func:`asas_torch.kernels.cpu.mr8_texton_histograms`."""
+    from .cpu import mr8_texton_histograms as kernel
+
+    return kernel(*args, **kwargs)
+
+
+def smallest_k_grouped(*args, **kwargs):
+    """See :func:`asas_torch.kernels.cpu.smallest_k_grouped`."""
+    from .cpu import smallest_k_grouped as kernel
+
+    return kernel(*args, **kwargs)
