@@ -225,7 +225,7 @@ def extrapolate(stored_es: np.ndarray, stored_src: np.ndarray, slip0: np.ndarray
     """
     t_count = stored_es.shape[0]
     defined = stored_src != NO_DATA
-    with np.errstate(invalid="ignore", divide="ignore"):
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):  # non-finite ratios are dropped below
         ratio = slip0[:, None] / slip0[None, :]  # [i, j]
     bad = ~np.isfinite(ratio) | (slip0[None, :] <= 0) | np.isnan(slip0[:, None])
     ratio = np.maximum(np.where(bad, 1.0, ratio), 1.0)
