@@ -23,6 +23,7 @@ import argparse
 import dataclasses
 import hashlib
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -185,7 +186,9 @@ def main(argv=None) -> int:
 
 def provenance(args, train, m: dict) -> dict:
     manifest = Path(args.cells).parent / "manifest.csv"
-    return {"cells": str(Path(args.cells).resolve()), "classes": CLASSES, "split": f"train sol < {args.cut}",
+    # Relative to the project, as the libraries record it: no machine's path in a checkpoint.
+    cells = os.path.relpath(Path(args.cells).resolve(), ROOT)
+    return {"cells": cells, "classes": CLASSES, "split": f"train sol < {args.cut}",
             "n_train": len(train), "augment": m["augment"], "script": "scripts/train_cnn.py",
             "manifest_sha256": hashlib.sha256(manifest.read_bytes()).hexdigest() if manifest.is_file() else None,
             "test_average_sol_split": float(m["average"]),
