@@ -16,7 +16,7 @@ from PIL import Image
 from _libraries import small_library
 from asas_torch.archive import CELL_SCHEMA, classify_archive, classify_products, run_settings
 from asas_torch.archive.engine import ArchiveSettings, engine_for
-from asas_torch.archive.writers import done_keys, part_files, read_cells
+from asas_torch.archive.writers import done_keys, part_files, part_infos, read_cells
 from asas_torch.cli import main
 from asas_torch.config import Config
 from asas_torch.data.discover import ArchiveError
@@ -133,7 +133,7 @@ def test_parquet_parts_follow_the_schema(library, archive, tmp_path):
     info = json.loads(pq.read_schema(part).metadata[b"asas"])
     assert info["cells"] == 54 and len(info["images"]) == 3 and sum(info["class_counts"].values()) == 54
     assert set(table.column("image").to_pylist()) == {str(p.resolve()) for p in archive.glob("*_image.png")}
-    assert done_keys(out) == set(info["images"])
+    assert done_keys(part_infos(out)) == set(info["images"])
 
 
 def test_another_spelling_resumes_and_a_finished_job_keeps_its_summary(library, archive, tmp_path, monkeypatch):

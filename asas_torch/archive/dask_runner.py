@@ -40,7 +40,7 @@ def parse_dask_spec(spec: str) -> tuple[str, int | str]:
     text = spec.strip()
     m = re.fullmatch(r"local(?::(\d+))?", text)
     if m:
-        from .runner import default_workers
+        from asas_torch.machine import default_workers
 
         n = int(m.group(1)) if m.group(1) else max(1, default_workers())
         if n < 1:

@@ -23,7 +23,6 @@ from __future__ import annotations
 import json
 import math
 import multiprocessing
-import os
 import shutil
 import time
 import uuid
@@ -31,15 +30,16 @@ import warnings
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable
+from typing import Any
 
 from asas_torch.classify.library import TerrainLibrary
 from asas_torch.data.discover import ArchiveError, find_images
+from asas_torch.machine import default_workers
 
 from .engine import ArchiveSettings, Partition, PartitionReport, run_partition
 from asas_torch.atomic import atomic_write_text
 
-from .writers import FORMATS, archive_totals, clean_temporaries, done_keys, merge_csv, write_skipped
+from .writers import FORMATS, archive_totals, clean_temporaries, done_keys, merge_csv, part_infos, write_skipped
 
 __all__ = ["classify_archive", "ArchiveSummary", "plan_partitions", "default_workers", "run_settings",
            "LOCK_NAME"]
@@ -104,15 +104,6 @@ class ArchiveSummary:
                 "stage_s": {k: round(v, 3) for k, v in self.stage_s.items()},
             },
         }
-
-
-def default_workers() -> int:
-    """Worker processes ``asas classify`` uses unless told: one per core, up
-    to 4, and none on a single core. Measured on two cores (2,000-image
-    synthetic archive, ``scripts/bench_classify.py``): two workers classify
-    about 1.6x as many images per second as the in-process path."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return 0 if cores < 2 else min(cores, 4)
 
 
 def run_settings(workers: int | None, threads: int = 0) -> tuple[int, int]:
@@ -285,7 +276,8 @@ def classify_archive(
             # Cells must be cut and normalised the way the library's were.
             pcfg = PreprocessConfig(far_field_fraction=pcfg.far_field_fraction, cell_size=lib_p.cell_size,
                                     intensity_normalization=lib_p.intensity_normalization)
-        done = done_keys(out)
+        infos = part_infos(out)
+        done = done_keys(infos)
         items: dict[str, str] = {}
         for p in paths:
             items.setdefault(str(Path(p).resolve()), str(p))
@@ -302,6 +294,8 @@ def classify_archive(
         summary = ArchiveSummary(already_done=len(items) - len(todo), partitions=len(partitions),
                                  engine="dask" if client is not None else ("pool" if workers else "in-process"))
         bar = tqdm(total=len(todo), desc="classify", unit="img", disable=None if progress is None else not progress)
+        # In this process the bar moves per product; elsewhere per partition report.
+        per_product = summary.engine == "in-process"
 
         def on_report(rep: PartitionReport) -> None:
             summary.run_images += len(rep.keys)
@@ -315,7 +309,6 @@ def classify_archive(
             if not per_product:
                 bar.update(len(rep.keys) + len(rep.skipped))
 
-        per_product = client is None and workers == 0
         t0 = time.perf_counter()
         try:
             if partitions and client is not None:
@@ -329,7 +322,7 @@ def classify_archive(
         finally:
             bar.close()
         summary.seconds = time.perf_counter() - t0
-        totals = archive_totals(out)
+        totals = archive_totals(part_infos(out, known=infos))
         summary.images, summary.cells = totals["images"], totals["cells"]
         names = list(library.classes) + (["unknown"] if unknown_below > 0 else [])
         summary.class_counts = {n: totals["class_counts"].get(n, 0) for n in names}

@@ -33,7 +33,7 @@ import pyarrow as pa
 
 from asas_torch.atomic import atomic_write_text, fsync_dir, temp_path
 
-__all__ = ["CELL_SCHEMA", "FORMATS", "cells_table", "write_part", "part_files", "done_keys", "archive_totals",
+__all__ = ["CELL_SCHEMA", "FORMATS", "cells_table", "write_part", "part_files", "part_infos", "done_keys", "archive_totals",
            "write_skipped", "read_cells", "merge_csv", "clean_temporaries"]
 
 #: Output formats of the cell rows.
@@ -158,27 +158,30 @@ def _part_info(path: Path) -> dict:
             "class_counts": {c["values"]: int(c["counts"]) for c in counts}}
 
 
-def done_keys(out_dir: str | Path) -> set[str]:
-    """Keys of every product in a complete part (what a resume skips)."""
-    done: set[str] = set()
-    for p in part_files(out_dir):
-        done.update(_part_info(p)["images"])
-    return done
+def part_infos(out_dir: str | Path, known: dict | None = None) -> dict[Path, dict]:
+    """:func:`_part_info` of every complete part under ``OUT/cells``; parts
+    already in ``known`` (an earlier result) are not read again, so a run
+    reads each footer once: at its start, and its own new parts at its end."""
+    known = known or {}
+    return {p: known[p] if p in known else _part_info(p) for p in part_files(out_dir)}
 
 
-def archive_totals(out_dir: str | Path) -> dict:
-    """Products, cells and cells per class over every complete part: the
-    whole archive as classified so far, however many runs it took."""
-    images: set[str] = set()
-    cells = 0
+def done_keys(infos: dict[Path, dict]) -> set[str]:
+    """Keys of every product in the parts of :func:`part_infos` (what a
+    resume skips)."""
+    return {key for info in infos.values() for key in info["images"]}
+
+
+def archive_totals(infos: dict[Path, dict]) -> dict:
+    """Products, cells and cells per class over the parts of
+    :func:`part_infos`: the whole archive as classified so far, however many
+    runs it took."""
     counts: dict[str, int] = {}
-    for p in part_files(out_dir):
-        info = _part_info(p)
-        images.update(info["images"])
-        cells += int(info["cells"])
+    for info in infos.values():
         for k, v in info["class_counts"].items():
             counts[k] = counts.get(k, 0) + int(v)
-    return {"images": len(images), "cells": cells, "class_counts": counts, "parts": len(part_files(out_dir))}
+    return {"images": len(done_keys(infos)), "cells": sum(int(i["cells"]) for i in infos.values()),
+            "class_counts": counts, "parts": len(infos)}
 
 
 def write_skipped(out_dir: str | Path, skipped: Iterable[tuple[str, str]]) -> Path:

@@ -163,34 +163,40 @@ class TerrainClassifier:
         ``intensities`` (mean normalised cell values) are needed when IT is on;
         a cell that IT relabels keeps the confidence of the texture vote.
         """
-        self.refresh()
-        pred, conf = self.model_.predict_with_confidence(torch.as_tensor(descriptors, dtype=torch.float32))
-        pred, conf = torch.as_tensor(pred), torch.as_tensor(conf)
-        if self.intensity_thresholding != "none" and self.thresholder_.rules:
-            if intensities is None:
-                raise ValueError("intensities: needed for intensity thresholding (or set it to 'none')")
-            pred = self.thresholder_.transform(pred, intensities)
-        return pred, conf
+        labels, conf, _ = self._predict(descriptors, intensities, with_proba=False)
+        return labels, conf
 
     def predict_proba(self, descriptors: torch.Tensor, intensities: torch.Tensor | None = None) -> torch.Tensor:
         """``(M, C)`` class probabilities: the model's (k-NN votes, SVM
         probabilities), with intensity thresholding applied as it is to the
         labels: where a rule relabels a cell from its source class to its
         target, the source's probability moves to the target."""
+        return self._predict(descriptors, intensities, with_proba=True)[2]
+
+    def predict_with_proba(self, descriptors: torch.Tensor, intensities: torch.Tensor | None = None):
+        """``(labels, confidence, probabilities)`` in one pass: what
+        :meth:`predict` and :meth:`predict_proba` give, without predicting
+        twice."""
+        return self._predict(descriptors, intensities, with_proba=True)
+
+    def _predict(self, descriptors, intensities, with_proba: bool):
         self.refresh()
         x = torch.as_tensor(descriptors, dtype=torch.float32)
-        proba = torch.as_tensor(self.model_.predict_proba(x), dtype=torch.float32).clone()
+        pred, conf = self.model_.predict_with_confidence(x)
+        pred, conf = torch.as_tensor(pred), torch.as_tensor(conf)
+        proba = torch.as_tensor(self.model_.predict_proba(x), dtype=torch.float32).clone() if with_proba else None
         if self.intensity_thresholding != "none" and self.thresholder_.rules:
             if intensities is None:
                 raise ValueError("intensities: needed for intensity thresholding (or set it to 'none')")
-            pred = torch.as_tensor(self.model_.predict_with_confidence(x)[0])
             moved = torch.as_tensor(self.thresholder_.transform(pred, intensities))
-            rows = torch.nonzero(moved != pred).flatten()
-            if len(rows):
-                src, dst = pred[rows], moved[rows]
-                proba[rows, dst] += proba[rows, src]
-                proba[rows, src] = 0.0
-        return proba
+            if proba is not None:
+                rows = torch.nonzero(moved != pred).flatten()
+                if len(rows):
+                    src, dst = pred[rows], moved[rows]
+                    proba[rows, dst] += proba[rows, src]
+                    proba[rows, src] = 0.0
+            pred = moved
+        return pred, conf, proba
 
     # ------------------------------------------------------- cells directly
     def add_cells(self, cells: torch.Tensor, labels: Any, descriptor=None, groups: Any = None) -> "TerrainClassifier":

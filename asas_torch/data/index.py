@@ -86,6 +86,7 @@ import numpy as np
 import pyarrow as pa
 
 from asas_torch.atomic import fsync_dir, temp_path
+from asas_torch.machine import default_workers
 from asas_torch.data.discover import find_images
 from asas_torch.data.readers import PDS_SUFFIXES
 
@@ -170,13 +171,6 @@ def camera_of(instrument: str | None) -> str | None:
     if any(p.startswith(("MAST", "MCZ")) for p in parts):
         return "MASTCAM"
     return "OTHER"
-
-
-def default_workers() -> int:
-    """Label-parsing processes unless told: one per core up to 4, none on a
-    single core (the same rule as ``asas classify``)."""
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return 0 if cores < 2 else min(cores, 4)
 
 
 # --------------------------------------------------------------------------

@@ -612,13 +612,6 @@ def _stretch_integers(array: np.ndarray, percentiles, valid, out_range) -> np.nd
     return np.take(lut, codes)
 
 
-#: The "auto" rule per product kind (docs/data.md, "PDS products"): products
-#: of more than 8 significant bits are stretched, 8-bit ones (display or
-#: companded EDRs) are divided by 255. Measured with
-#: scripts/measure_pds_stretch.py.
-_STRETCH_KINDS = ("RAD", "RAS", "ILT", "EDR", "FFL", "EDN", "RAL", "RAF", "RAW")
-
-
 def scaling_rule(label_or_meta, dtype: np.dtype, scaling: str = "auto") -> str:
     """Which mapping a product gets: ``"stretch"`` or ``"bits"``.
 
@@ -672,19 +665,6 @@ def _valid_mask(array: np.ndarray, missing: tuple[float, ...]) -> np.ndarray:
     return valid
 
 
-def _map_bands(array: np.ndarray) -> np.ndarray:
-    """(bands, H, W) -> (H, W): 3 or 4 bands by the 601 luma weights, 2 the
-    first, others averaged (the readers' rule)."""
-    from asas_torch.data.readers import LUMA_601
-
-    n = array.shape[0]
-    if n in (3, 4):
-        return np.tensordot(LUMA_601, array[:3].astype(np.float64), axes=1)
-    if n == 2:
-        return array[0].astype(np.float64)
-    return array.astype(np.float64).mean(axis=0)
-
-
 def _pds_array(path: Path, data, label: _Label) -> np.ndarray:
     from asas_torch.data.readers import _pds_image
 
@@ -711,7 +691,7 @@ def read_pds(path: str | Path, config: ReadConfig | None = None) -> tuple[np.nda
             that cannot be decoded; the message names the file.
     """
     from asas_torch.config import ReadConfig
-    from asas_torch.data.readers import ImageReadError
+    from asas_torch.data.readers import ImageReadError, combine_bands
 
     config = config or ReadConfig()
     path = Path(path)
@@ -761,7 +741,7 @@ def read_pds(path: str | Path, config: ReadConfig | None = None) -> tuple[np.nda
     else:  # single-band integers stay integers: the stretch has a table path for them
         unit = array if array.ndim == 2 and array.dtype.kind in "iu" else array.astype(np.float64)
     if unit.ndim == 3:
-        grey = _map_bands(np.where(valid, unit, 0.0))
+        grey = combine_bands(np.where(valid, unit, 0.0))
         valid = valid.all(axis=0)
     else:
         grey = unit

@@ -51,6 +51,7 @@ __all__ = [
     "read_image",
     "read_product",
     "to_grayscale_float",
+    "combine_bands",
 ]
 
 #: Suffixes (lower case) decoded by PIL.
@@ -130,14 +131,20 @@ def to_grayscale_float(array: np.ndarray, bits: int | None = None, channels_firs
         raise ValueError(f"unsupported sample type {array.dtype}")
 
     if data.ndim == 3:
-        n = data.shape[0]
-        if n in (3, 4):  # RGB or RGBA: luma of the colour bands, alpha dropped
-            data = np.tensordot(LUMA_601, data[:3], axes=1)
-        elif n == 2:  # grey + alpha
-            data = data[0]
-        else:
-            data = data.mean(axis=0)
+        data = combine_bands(data)
     return np.clip(data, 0.0, 1.0).astype(np.float32)
+
+
+def combine_bands(data: np.ndarray) -> np.ndarray:
+    """``(bands, H, W)`` -> ``(H, W)`` float64: 3 or 4 bands (RGB, RGBA) by
+    the 601 luma weights of the colour bands, 2 (grey + alpha) the first,
+    any other count averaged."""
+    n = data.shape[0]
+    if n in (3, 4):
+        return np.tensordot(LUMA_601, np.asarray(data[:3], dtype=np.float64), axes=1)
+    if n == 2:
+        return np.asarray(data[0], dtype=np.float64)
+    return np.asarray(data, dtype=np.float64).mean(axis=0)
 
 
 def _too_large(path: Path, width: int, height: int, bands: int, max_pixels: int) -> ImageReadError:
@@ -148,7 +155,9 @@ def _too_large(path: Path, width: int, height: int, bands: int, max_pixels: int)
     )
 
 
-def _read_pil(path: Path, max_pixels: int) -> np.ndarray:
+def _read_pil(path: Path, max_pixels: int) -> tuple[np.ndarray, int | None]:
+    """``(grey image, bands of the file)``; bands is None for a TIFF only
+    tifffile can read."""
     from PIL import Image
 
     try:
@@ -157,6 +166,7 @@ def _read_pil(path: Path, max_pixels: int) -> np.ndarray:
             width, height = im.size
             if width * height > max_pixels:
                 raise _too_large(path, width, height, 1, max_pixels)
+            bands = len(im.getbands())
             im.load()
             mode = im.mode
             if mode in ("L", "1", "I;16", "I;16B", "I;16L", "I;16N", "F"):
@@ -180,9 +190,9 @@ def _read_pil(path: Path, max_pixels: int) -> np.ndarray:
         raise ImageReadError(path, f"image too large for PIL's safety limit ({exc})") from None
     except Exception as exc:  # PIL raises many kinds (OSError, SyntaxError, ValueError, ...)
         if path.suffix.lower() in (".tif", ".tiff"):
-            return _read_tifffile(path, exc, max_pixels)
+            return _read_tifffile(path, exc, max_pixels), None
         raise ImageReadError(path, f"cannot decode image ({type(exc).__name__}: {exc})") from None
-    return to_grayscale_float(arr)
+    return to_grayscale_float(arr), bands
 
 
 def _read_tifffile(path: Path, pil_error: Exception, max_pixels: int) -> np.ndarray:
@@ -228,12 +238,6 @@ def _pds_image(data, path: Path) -> tuple[np.ndarray, str]:
             return value, key
     detail = f" ({'; '.join(errors)})" if errors else ""
     raise ImageReadError(path, f"no image array in the PDS product (objects: {', '.join(keys) or 'none'}){detail}")
-
-
-def _read_pds(path: Path, config: ReadConfig | None = None) -> np.ndarray:
-    from asas_torch.data.pds import read_pds
-
-    return read_pds(path, config)[0]
 
 
 def _check_path(path: Path) -> str:
@@ -298,23 +302,14 @@ def read_product(path: str | Path, config: ReadConfig | None = None) -> tuple[np
     if suffix in PDS_SUFFIXES:
         image, meta = read_pds(path, config)
         return _check_decoded(path, image), meta
-    image = _check_decoded(path, _read_pil(path, config.max_pixels))
+    image, bands = _read_pil(path, config.max_pixels)
+    image = _check_decoded(path, image)
     meta = ProductMeta(
         product_id=path.stem,
         lines=int(image.shape[0]),
         samples=int(image.shape[1]),
-        bands=_pil_bands(path),
+        bands=bands,
         label_path=None,
         data_path=str(path.resolve()),
     )
     return image, meta
-
-
-def _pil_bands(path: Path) -> int | None:
-    from PIL import Image
-
-    try:
-        with Image.open(path) as im:
-            return len(im.getbands())
-    except Exception:  # only informative; tifffile-only TIFFs land here
-        return None

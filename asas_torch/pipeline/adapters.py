@@ -21,8 +21,8 @@ class CellClassifier(Protocol):
     ``classify(cells (B,1,h,w) float32, intensities (B,) float32)`` returns
     ``labels (B,)`` int64 indices into ``classes`` (-1 allowed for
     "unknown") and ``confidences (B,)`` in [0, 1]. A classifier that also
-    has ``classify_proba(cells, intensities) -> (B, C)`` class
-    probabilities gets risk under uncertainty (:mod:`.risk`).
+    has ``classify_with_proba(cells, intensities) -> (labels, confidences,
+    (B, C) class probabilities)`` gets risk under uncertainty (:mod:`.risk`).
     """
 
     classes: Sequence[str]
@@ -87,9 +87,10 @@ class LibraryClassifier:
     def classify(self, cells, intensities):
         return self.classifier.predict(self.describe(cells), intensities)
 
-    def classify_proba(self, cells, intensities) -> torch.Tensor:
-        """``(B, C)`` class probabilities (:meth:`TerrainClassifier.predict_proba`)."""
-        return self.classifier.predict_proba(self.describe(cells), intensities)
+    def classify_with_proba(self, cells, intensities):
+        """``(labels, confidences, probabilities (B, C))`` from one
+        description of the cells (:meth:`TerrainClassifier.predict_with_proba`)."""
+        return self.classifier.predict_with_proba(self.describe(cells), intensities)
 
     def add(self, cells: torch.Tensor, labels) -> None:
         """Add approved cells (names or indices) to the library."""

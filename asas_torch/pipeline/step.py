@@ -135,14 +135,16 @@ def run_step(
     n_rows, n_cols = (int(v) for v in grid)
     rc = _grid_positions(origins, s, (n_rows, n_cols))
     batch = cells.cells
-    with_proba = callable(getattr(clf, "classify_proba", None))  # optional part of the CellClassifier protocol
+    with_proba = callable(getattr(clf, "classify_with_proba", None))  # optional part of the CellClassifier protocol
     proba = None
     if len(origins):
         intensities = batch.mean(dim=(1, 2, 3))
-        labels, conf = clf.classify(batch, intensities)
-        labels, conf = _np(labels).astype(np.int64).ravel(), _np(conf).astype(np.float64).ravel()
         if with_proba:
-            proba = _np(clf.classify_proba(batch, intensities)).astype(np.float64)
+            labels, conf, proba = clf.classify_with_proba(batch, intensities)
+            proba = _np(proba).astype(np.float64)
+        else:
+            labels, conf = clf.classify(batch, intensities)
+        labels, conf = _np(labels).astype(np.int64).ravel(), _np(conf).astype(np.float64).ravel()
     else:
         labels, conf = np.zeros(0, np.int64), np.zeros(0)
     lab_grid = np.full((n_rows, n_cols), -1, dtype=np.int64)
