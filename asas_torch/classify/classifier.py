@@ -15,7 +15,7 @@ import torch
 from .knn import KNNClassifier, loo_neighbors, vote
 from .library import TerrainLibrary
 from .svm import SVMClassifier
-from .thresholding import IntensityThresholder
+from .thresholding import IntensityThresholder, relabel_probabilities
 
 __all__ = ["TerrainClassifier", "descriptor_for", "METHODS"]
 
@@ -169,8 +169,8 @@ class TerrainClassifier:
     def predict_proba(self, descriptors: torch.Tensor, intensities: torch.Tensor | None = None) -> torch.Tensor:
         """``(M, C)`` class probabilities: the model's (k-NN votes, SVM
         probabilities), with intensity thresholding applied as it is to the
-        labels: where a rule relabels a cell from its source class to its
-        target, the source's probability moves to the target."""
+        labels (:func:`~asas_torch.classify.thresholding.relabel_probabilities`:
+        a relabelled cell's source and target probabilities swap)."""
         return self._predict(descriptors, intensities, with_proba=True)[2]
 
     def predict_with_proba(self, descriptors: torch.Tensor, intensities: torch.Tensor | None = None):
@@ -184,17 +184,13 @@ class TerrainClassifier:
         x = torch.as_tensor(descriptors, dtype=torch.float32)
         pred, conf = self.model_.predict_with_confidence(x)
         pred, conf = torch.as_tensor(pred), torch.as_tensor(conf)
-        proba = torch.as_tensor(self.model_.predict_proba(x), dtype=torch.float32).clone() if with_proba else None
+        proba = torch.as_tensor(self.model_.predict_proba(x), dtype=torch.float32) if with_proba else None
         if self.intensity_thresholding != "none" and self.thresholder_.rules:
             if intensities is None:
                 raise ValueError("intensities: needed for intensity thresholding (or set it to 'none')")
             moved = torch.as_tensor(self.thresholder_.transform(pred, intensities))
             if proba is not None:
-                rows = torch.nonzero(moved != pred).flatten()
-                if len(rows):
-                    src, dst = pred[rows], moved[rows]
-                    proba[rows, dst] += proba[rows, src]
-                    proba[rows, src] = 0.0
+                proba = relabel_probabilities(proba, pred, moved)
             pred = moved
         return pred, conf, proba
 

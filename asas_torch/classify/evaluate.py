@@ -34,7 +34,7 @@ from .knn import KNNClassifier, loo_neighbors, vote
 from .metrics import confusion_matrix, summarize
 from .selection import DEFAULT_KS, grouped_folds, select_k
 from .svm import SVMClassifier
-from .thresholding import IntensityThresholder
+from .thresholding import IntensityThresholder, relabel_probabilities
 
 __all__ = ["EvalSetup", "evaluate", "cross_validate", "library_loo_predictions", "group_ids", "describe_cells", "write_outputs", "markdown_table", "ALL_METHODS",
            "REQUIRED_METHODS", "CALIBRATED_METHODS", "method_probas", "validation_folds", "calibration_summary"]
@@ -251,18 +251,6 @@ def _run_split(train, test, setup: EvalSetup, seed: int, timings: dict,
 CALIBRATED_METHODS = ("nn", "knn", "knn_it_fixed", "knn_it_adaptive", "svm", "svm_it_adaptive", "cnn")
 
 
-def _swap_changed(proba: torch.Tensor, before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
-    """IT moves a cell from class s to t: swap those two probabilities, so
-    the confidence of the IT label is what the classifier gave s."""
-    p = proba.clone()
-    rows = (before != after).nonzero().flatten()
-    if rows.numel():
-        s, t = before[rows], after[rows]
-        ps, pt = p[rows, s].clone(), p[rows, t].clone()
-        p[rows, s], p[rows, t] = pt, ps
-    return p
-
-
 def method_probas(setup: EvalSetup, train, d_tr, test, d_te, n_classes: int, seed: int,
                   methods=None) -> dict[str, tuple[torch.Tensor, torch.Tensor]]:
     """``{method: (predictions, probabilities)}`` of every calibrated method
@@ -290,7 +278,7 @@ def method_probas(setup: EvalSetup, train, d_tr, test, d_te, n_classes: int, see
                     loo = library_loo_predictions(d_tr, y_tr, train.groups, setup.k, n_classes)
                 it = IntensityThresholder(rules, mode, setup.adaptive_rule).fit(train.intensities, y_tr, loo)
                 p2 = torch.as_tensor(it.transform(pred, test.intensities))
-                out[name] = (p2, _swap_changed(proba, pred, p2))
+                out[name] = (p2, relabel_probabilities(proba, pred, p2))
     if methods & {"svm", "svm_it_adaptive"}:
         svm = SVMClassifier(setup.svm_kernel, setup.svm_C).fit(d_tr, y_tr, n_classes)
         pred, proba = svm.predict_with_confidence(d_te)[0], svm.predict_proba(d_te)
@@ -302,7 +290,7 @@ def method_probas(setup: EvalSetup, train, d_tr, test, d_te, n_classes: int, see
                 loo = library_loo_predictions(d_tr, y_tr, train.groups, setup.k, n_classes)
             it = IntensityThresholder(rules, "adaptive", setup.adaptive_rule).fit(train.intensities, y_tr, loo)
             p2 = torch.as_tensor(it.transform(pred, test.intensities))
-            out["svm_it_adaptive"] = (p2, _swap_changed(proba, pred, p2))
+            out["svm_it_adaptive"] = (p2, relabel_probabilities(proba, pred, p2))
     if "cnn" in methods:
         from .cnn import CNNClassifier
 

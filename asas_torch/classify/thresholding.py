@@ -43,7 +43,8 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-__all__ = ["learn_threshold", "learn_threshold_from_predictions", "ADAPTIVE_RULES", "apply_rules", "IntensityThresholder", "THESIS_JPL_THRESHOLD", "THESIS_CSA_THRESHOLD"]
+__all__ = ["learn_threshold", "learn_threshold_from_predictions", "ADAPTIVE_RULES", "apply_rules", "relabel_probabilities",
+           "IntensityThresholder", "THESIS_JPL_THRESHOLD", "THESIS_CSA_THRESHOLD"]
 
 #: The thesis's hard-coded thresholds on our scale (mean cell intensity):
 #: JPL gravel -> bedrock, 1400 / (50 * 50); CSA sand -> bedrock, 5000 / (100 * 100).
@@ -164,6 +165,20 @@ def apply_rules(
             continue
         out[(pred == source) & (inten > t)] = target
     return out
+
+
+def relabel_probabilities(proba: torch.Tensor, before: torch.Tensor, after: torch.Tensor) -> torch.Tensor:
+    """Class probabilities after IT: where a rule moved a cell from class s
+    to t, the two probabilities swap, so the IT label carries what the
+    texture vote gave s (the confidence :meth:`IntensityThresholder.transform`
+    leaves with the label) and the rows still sum to 1."""
+    p = proba.clone()
+    rows = (before != after).nonzero().flatten()
+    if rows.numel():
+        s, t = before[rows], after[rows]
+        ps, pt = p[rows, s].clone(), p[rows, t].clone()
+        p[rows, s], p[rows, t] = pt, ps
+    return p
 
 
 class IntensityThresholder:

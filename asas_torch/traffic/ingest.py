@@ -46,12 +46,21 @@ def log_record(data: bytes):
 
 
 def taken_lines(model, data: bytes) -> int:
-    """How many leading lines of ``data`` the model has already taken."""
+    """How many leading lines of ``data`` the model has already taken.
+
+    The prefixes are hashed by one running SHA-256 over the records in
+    length order, so a log ingested many times as it grew is read once, not
+    once per record."""
     taken = 0
-    for rec in model.ingested_:
-        if rec.nbytes <= len(data) and rec.lines > taken:
-            if hashlib.sha256(data[: rec.nbytes]).hexdigest() == rec.sha256:
-                taken = rec.lines
+    running = hashlib.sha256()
+    pos = 0
+    for rec in sorted(model.ingested_, key=lambda r: r.nbytes):
+        if rec.nbytes > len(data):
+            break
+        running.update(data[pos: rec.nbytes])
+        pos = rec.nbytes
+        if rec.lines > taken and running.copy().hexdigest() == rec.sha256:
+            taken = rec.lines
     return taken
 
 
