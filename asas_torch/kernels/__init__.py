@@ -1,8 +1,9 @@
 """Fused CPU kernels (Numba): the per-pixel stages that follow the filtering
 of the descriptors, and the k-NN selection, as one compiled pass each.
 
-This is the public interface; the kernels live in :mod:`.cpu`, which is
-imported (and Numba with it) only when a kernel is first called, so
+This is the public interface; the kernels live in :mod:`.hog`, :mod:`.gabor`,
+:mod:`.textons` and :mod:`.select` (shared options in :mod:`._common`),
+which are imported (and Numba with it) only when a kernel is first called, so
 ``import asas_torch`` stays light. :func:`fused_cpu` says whether a tensor
 takes them: on the CPU and not tracked by autograd; everything else takes
 the torch ops, which stay the definition (any device, differentiable), and
@@ -28,28 +29,28 @@ def fused_cpu(t: torch.Tensor) -> bool:
 
 
 def hog_histograms(*args, **kwargs):
-    """See :func:`asas_torch.kernels.cpu.hog_histograms`."""
-    from .cpu import hog_histograms as kernel
+    """See :func:`asas_torch.kernels.hog.hog_histograms`."""
+    from .hog import hog_histograms as kernel
 
     return kernel(*args, **kwargs)
 
 
 def gabor_mean_magnitudes(*args, **kwargs):
-    """See :func:`asas_torch.kernels.cpu.gabor_mean_magnitudes`."""
-    from .cpu import gabor_mean_magnitudes as kernel
+    """See :func:`asas_torch.kernels.gabor.gabor_mean_magnitudes`."""
+    from .gabor import gabor_mean_magnitudes as kernel
 
     return kernel(*args, **kwargs)
 
 
 def mr8_texton_histograms(*args, **kwargs):
-    """See :func:`asas_torch.kernels.cpu.mr8_texton_histograms`."""
-    from .cpu import mr8_texton_histograms as kernel
+    """See :func:`asas_torch.kernels.textons.mr8_texton_histograms`."""
+    from .textons import mr8_texton_histograms as kernel
 
     return kernel(*args, **kwargs)
 
 
 def smallest_k_grouped(*args, **kwargs):
-    """See :func:`asas_torch.kernels.cpu.smallest_k_grouped`."""
-    from .cpu import smallest_k_grouped as kernel
+    """See :func:`asas_torch.kernels.select.smallest_k_grouped`."""
+    from .select import smallest_k_grouped as kernel
 
     return kernel(*args, **kwargs)
