@@ -9,6 +9,10 @@ as YAML, so ``--set descriptor.scales=[1,2,4,6]`` works).
 
 Sections are registered in :data:`SECTIONS`; each subsystem owns its own
 dataclass here so that one file tells a reader every knob the system has.
+
+Why one module of about 530 lines: the sections, the strict conversion and
+the range checks are read together (a knob, its type and its allowed values),
+and the loader needs every section; split, each half would import the other.
 """
 
 from __future__ import annotations

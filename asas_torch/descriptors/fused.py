@@ -30,11 +30,15 @@ import torch
 
 from ._base import Descriptor
 from ._checks import NotFittedError
+from .gist import GIST
+from .hog import HOG
+from .textons import Textons
 
 __all__ = ["Fused", "FUSABLE"]
 
-#: Descriptors a fusion may hold.
-FUSABLE = ("hog", "gist", "textons")
+#: Descriptors a fusion may hold, by name (built here from their configs, so
+#: the fusion does not go back through the registry that builds it).
+FUSABLE: dict[str, type[Descriptor]] = {"hog": HOG, "gist": GIST, "textons": Textons}
 
 
 class Fused(Descriptor):
@@ -53,8 +57,6 @@ class Fused(Descriptor):
     def __init__(self, parts: Sequence[str] = ("hog", "gist", "textons"), base_config=None):
         from asas_torch.config import DescriptorConfig
 
-        from .registry import build_descriptor
-
         base = base_config if base_config is not None else DescriptorConfig()
         super().__init__(base.mode)
         parts = [str(p) for p in parts]
@@ -68,7 +70,7 @@ class Fused(Descriptor):
         self.parts = parts
         self._base = base
         self.blocks = torch.nn.ModuleList(
-            [build_descriptor(dataclasses.replace(base, name=p, parts=[])) for p in parts])
+            [FUSABLE[p].from_config(dataclasses.replace(base, name=p, parts=[])) for p in parts])
         self.out_dim = sum(b.out_dim for b in self.blocks)
         self.register_buffer("mean", torch.zeros(self.out_dim))
         self.register_buffer("scale", torch.ones(self.out_dim))
