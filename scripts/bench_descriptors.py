@@ -9,7 +9,10 @@ batched run (each descriptor runs in its own subprocess so the figure is its
 own), and the operation count per cell (thesis 3.4.2 method, and an estimate
 of what we run). Optional: ``--stream N`` streams N cells through each
 descriptor and reports peak RSS (memory bounded by the chunk, not the
-archive); ``--dense`` compares dense whole-image filtering with per-cell
+archive); every row also gives the achieved GFLOP/s and the fraction of the
+machine's ceiling that bounds the stage (GEMM peak and memory bandwidth
+measured in the same run, cost model in ``scripts/ceiling.py``, as on
+``docs/performance.md``); ``--dense`` compares dense whole-image filtering with per-cell
 filtering; ``--conv-sweep`` times direct / FFT / separable Gabor paths per
 scale (the measurement behind ``conv="auto"``).
 
@@ -40,6 +43,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
+
+from ceiling import descriptor_cost, measure_ceilings, roof_fraction  # noqa: E402
 
 
 def _threads(args) -> int:
@@ -354,6 +359,8 @@ def main(argv=None) -> int:
 
     ours = {n: spawn_worker(n, args, per_desc_cells[n]) for n in names}
     peers = run_peers(names, n_peer, args.cell_size)
+    ceil = measure_ceilings(quick)
+    env.update(peak_gflops=ceil["peak"] / 1e9, bandwidth_gbs=ceil["bandwidth"] / 1e9)
 
     from asas_torch.descriptors import build_descriptor
     from asas_torch.descriptors.complexity import thesis_ops, implemented_ops, THESIS_OPS
@@ -375,6 +382,10 @@ def main(argv=None) -> int:
             "thesis_printed_ops": THESIS_OPS[n], "thesis_method_ops": thesis_ops(d, args.cell_size),
             "implemented_flops": implemented_ops(d, args.cell_size),
         })
+        cost = descriptor_cost(d, args.cell_size)
+        roof = roof_fraction(cost["flops"], cost["bytes"], o["cells_per_s"], ceil["peak"], ceil["bandwidth"])
+        rows[-1].update(bytes_per_cell=cost["bytes"], gflops=roof["gflops"], roof_fraction=roof["fraction"],
+                        roof_bound=roof["bound"])
 
     result = {"env": env, "descriptors": rows}
     print(f"# Descriptor benchmark ({'quick' if quick else 'full'})\n")
@@ -396,6 +407,12 @@ def main(argv=None) -> int:
         print(f"| {r['descriptor']} | {_fmt(r['cells_per_cpu_s'])} | {_fmt(r['peer_cells_per_cpu_s'], 1)} | "
               f"{_fmt(r['cpu_ratio_vs_loop'], 1)}x | {_fmt(pr.get('fft_loop_cpu'), 1)} | "
               f"{_fmt(r['cpu_ratio_vs_fftconvolve'], 1) + 'x' if r['cpu_ratio_vs_fftconvolve'] else '-'} |")
+    print(f"\nThe roof in this run: GEMM {env['peak_gflops']:.0f} GFLOP/s, bandwidth {env['bandwidth_gbs']:.1f} GB/s "
+          "(cost model: scripts/ceiling.py)\n")
+    print("| descriptor | FLOP/cell | bytes/cell | achieved GFLOP/s | fraction of roof | bound |\n|---|---:|---:|---:|---:|---|")
+    for r in rows:
+        print(f"| {r['descriptor']} | {_fmt(r['implemented_flops'])} | {_fmt(r['bytes_per_cell'])} | {r['gflops']:.1f} | "
+              f"{100 * r['roof_fraction']:.1f} % | {r['roof_bound']} |")
     print("\nPeer loops: " + "; ".join(f"{r['descriptor']}: {r['peer_loop']}" for r in rows))
 
     if args.stream:

@@ -10,9 +10,8 @@ Measures, in one run:
    MR8 Textons, k-NN (k = 25, 32-d, 10,000 and 100,000 library cells), and
    classifying an archive end to end (from ``scripts/bench_classify.py``'s
    last full run, ``docs/results/bench/classify.json``);
-3. each stage's FLOPs and bytes per cell as run (FLOPs from
-   :func:`asas_torch.descriptors.complexity.implemented_ops`; bytes: the
-   arrays each pass reads and writes, an estimate stated per stage),
+3. each stage's FLOPs and bytes per cell as run (the cost model and the
+   ceilings are ``scripts/ceiling.py``, shared with the benchmarks),
 
 and writes ``docs/performance.md`` (the table: achieved GFLOP/s and GB/s,
 the fraction of the ceiling that bounds the stage, where the rest of the
@@ -37,39 +36,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-
-def best_rate(fn, units: float, repeats: int = 3) -> float:
-    """``units`` per second of ``fn()``, best of ``repeats`` after a warm-up."""
-    fn()
-    best = 0.0
-    for _ in range(repeats):
-        t = time.perf_counter()
-        fn()
-        best = max(best, units / (time.perf_counter() - t))
-    return best
-
-
-# ------------------------------------------------------------------ ceilings
-def gemm_flops(n: int = 2048, repeats: int = 5) -> float:
-    import torch
-
-    a, b = torch.rand(n, n), torch.rand(n, n)
-    return best_rate(lambda: torch.mm(a, b), 2.0 * n**3, repeats)
-
-
-def memory_bandwidth(mb: int = 512, repeats: int = 5) -> dict:
-    """Bytes moved per second: copy (read + write) and triad (2 reads + write)."""
-    n = mb * 2**20 // 8
-    a, b, c = np.ones(n), np.ones(n), np.ones(n)
-    copy = best_rate(lambda: np.copyto(b, a), 2.0 * 8 * n, repeats)
-
-    def triad():
-        np.multiply(c, 3.0, out=a)
-        np.add(a, b, out=a)
-
-    # numpy's triad is two passes: c -> a, then a + b -> a (5 array passes).
-    tri = best_rate(triad, 5.0 * 8 * n, repeats)
-    return {"copy": copy, "triad": tri, "best": max(copy, tri)}
+from ceiling import best_rate, descriptor_cost, knn_cost, measure_ceilings, roof_fraction  # noqa: E402
 
 
 # ------------------------------------------------------------------ stages
@@ -126,9 +93,6 @@ def stage_rates(quick: bool, pds_root: Path) -> dict:
 
 def stage_costs(rates: dict) -> list[dict]:
     """FLOPs and bytes per cell as run, and what they achieve."""
-    from asas_torch.descriptors.complexity import implemented_ops
-    from asas_torch.descriptors.hog import hog_scale_sizes
-
     rows = []
     f4 = 4  # bytes per float32
     cell_bytes = 50 * 50 * f4
@@ -145,31 +109,19 @@ def stage_costs(rates: dict) -> list[dict]:
     rows.append({"stage": "preprocess", "what": "crop the far field, tile into 50x50 cells", "flops": None,
                  "bytes": 2 * cell_bytes, "cells_per_s": r["per_s"] * r["cells_per_item"],
                  "bytes_note": "each cell read once and written once"})
-    hog = rates["hog"]["module"]
-    sizes = hog_scale_sizes(50, hog.scales, hog.resize)
-    hog_bytes = cell_bytes + sum(2 * m * 50 * f4 + m * m * f4 for m in sizes if m != 50) + 32 * f4
-    for name, what, extra in (
-        ("hog", "HOG: 4 scales (resize GEMMs), gradients + binning (fused kernel)", hog_bytes),
-        ("gist", "GIST: 32 Gabor filters (separable / direct), mean magnitudes", None),
-        ("textons", "MR8 by FFT, maxima over orientations, nearest texton, histogram", None),
+    for name, what in (
+        ("hog", "HOG: 4 scales (resize GEMMs), gradients + binning (fused kernel)"),
+        ("gist", "GIST: 32 Gabor filters (separable / direct), mean magnitudes"),
+        ("textons", "MR8 by FFT, maxima over orientations, nearest texton, histogram"),
     ):
-        mod = rates[name]["module"]
-        flops = float(implemented_ops(mod))
-        if extra is None:
-            # the responses as run: every filter's output written once and read once
-            n_out = 32 if name == "gist" else mod.mr8.kernels.shape[0]
-            extra = cell_bytes + 2 * n_out * cell_bytes + 32 * f4
-        rows.append({"stage": name, "what": what, "flops": flops, "bytes": float(extra),
-                     "cells_per_s": rates[name]["cells_per_s"],
-                     "bytes_note": "input, the intermediate responses written and read once, output"})
+        cost = descriptor_cost(rates[name]["module"])
+        rows.append({"stage": name, "what": what, "flops": cost["flops"], "bytes": cost["bytes"],
+                     "cells_per_s": rates[name]["cells_per_s"], "bytes_note": cost["note"]})
     for n_lib in (10_000, 100_000):
-        r = rates[f"knn_{n_lib}"]
-        flops = 2.0 * 32 * n_lib + 3.0 * n_lib  # distance GEMM + norms and the group minima pass
-        block = 512
-        moved = 32 * f4 + n_lib * 32 * f4 / block + n_lib * f4 * 2  # query, library per block, distances w + r
+        cost = knn_cost(n_lib)
         rows.append({"stage": f"knn_{n_lib}", "what": f"k-NN, k = 25, 32-d, {n_lib:,}-cell library (exact)",
-                     "flops": flops, "bytes": moved, "cells_per_s": r["cells_per_s"],
-                     "bytes_note": "query, the library once per 512-query block, the distance block written and read"})
+                     "flops": cost["flops"], "bytes": cost["bytes"], "cells_per_s": rates[f"knn_{n_lib}"]["cells_per_s"],
+                     "bytes_note": cost["note"]})
     return rows
 
 
@@ -226,7 +178,7 @@ def report(rows, peak, bw, e2e, env) -> str:
         "",
         "## The machine's ceilings",
         "",
-        f"- dense float32 GEMM (`torch.mm`, 2048x2048): **{peak / 1e9:.1f} GFLOP/s**",
+        f"- dense float32 GEMM (`torch.mm`, {env['gemm_n']}x{env['gemm_n']}): **{peak / 1e9:.1f} GFLOP/s**",
         f"- memory bandwidth (numpy over {env['stream_mb']} MB arrays): copy {env['copy'] / 1e9:.1f} GB/s, "
         f"triad {env['triad'] / 1e9:.1f} GB/s; **{bw / 1e9:.1f} GB/s** used as the roof",
         f"- machine balance: {peak / bw:.1f} FLOP per byte (a stage below it is bound by memory, above it by "
@@ -242,17 +194,13 @@ def report(rows, peak, bw, e2e, env) -> str:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        gbs = r["bytes"] * r["cells_per_s"] / 1e9
+        f = roof_fraction(r["flops"], r["bytes"], r["cells_per_s"], peak, bw)
         if r["flops"] is None:
-            frac = gbs * 1e9 / bw
             lines.append(f"| {r['stage']} | {r['what']} | - | {r['bytes']:,.0f} | - | {r['cells_per_s']:,.0f} | - | "
-                         f"{gbs:.2f} | {100 * frac:.1f} % of bandwidth |")
+                         f"{f['gbs']:.2f} | {100 * f['fraction']:.1f} % of bandwidth |")
         else:
-            ai = r["flops"] / r["bytes"]
-            gfs = r["flops"] * r["cells_per_s"] / 1e9
-            roof = min(peak, bw * ai)
-            lines.append(f"| {r['stage']} | {r['what']} | {r['flops']:,.0f} | {r['bytes']:,.0f} | {ai:.1f} | "
-                         f"{r['cells_per_s']:,.0f} | {gfs:.2f} | {gbs:.2f} | {100 * gfs * 1e9 / roof:.1f} % |")
+            lines.append(f"| {r['stage']} | {r['what']} | {r['flops']:,.0f} | {r['bytes']:,.0f} | {f['intensity']:.1f} | "
+                         f"{r['cells_per_s']:,.0f} | {f['gflops']:.2f} | {f['gbs']:.2f} | {100 * f['fraction']:.1f} % |")
     lines += ["", "Bytes per cell are estimates of the arrays each pass reads and writes:"]
     for r in rows:
         lines.append(f"- {r['stage']}: {r['bytes_note']}")
@@ -305,16 +253,15 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     import torch
 
-    stream_mb = 128 if args.quick else 512
-    peak = gemm_flops(1536 if args.quick else 2048)
-    mem = memory_bandwidth(stream_mb)
-    bw = mem["best"]
+    ceil = measure_ceilings(args.quick)
+    peak, bw, stream_mb = ceil["peak"], ceil["bandwidth"], ceil["stream_mb"]
+    mem = {"copy": ceil["copy"], "triad": ceil["triad"], "best": bw}
     rates = stage_rates(args.quick, Path(args.pds_root))
     rows = stage_costs(rates)
     e2e = end_to_end(Path(args.classify_json), rows)
     env = {"date": time.strftime("%Y-%m-%d"), "cores": len(__import__("os").sched_getaffinity(0)),
            "torch": torch.__version__, "threads": torch.get_num_threads(), "stream_mb": stream_mb,
-           "copy": mem["copy"], "triad": mem["triad"]}
+           "copy": mem["copy"], "triad": mem["triad"], "gemm_n": ceil["gemm_n"]}
     plot(rows, peak, bw, Path(args.plot))
     Path(args.out).write_text(report(rows, peak, bw, e2e, env))
     for r in rows:

@@ -1,0 +1,109 @@
+"""The machine's ceilings and each stage's cost as run: one definition for
+``scripts/roofline.py`` and the benchmarks (``bench_descriptors.py``,
+``bench_knn.py``), so that every page reports the same fraction of the roof.
+
+- :func:`measure_ceilings`: dense float32 GEMM FLOP/s (``torch.mm``, all
+  torch threads) and memory bandwidth (numpy copy and triad over arrays far
+  larger than the caches, STREAM style), measured in the calling run;
+- :func:`descriptor_cost` / :func:`knn_cost`: FLOPs per cell (from
+  :func:`asas_torch.descriptors.complexity.implemented_ops`) and bytes per
+  cell (an estimate of the arrays each pass reads and writes, stated in the
+  returned note);
+- :func:`roof_fraction`: the achieved share of the ceiling that bounds a
+  stage at its arithmetic intensity, ``min(peak, bandwidth x intensity)``.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+__all__ = ["best_rate", "gemm_flops", "memory_bandwidth", "measure_ceilings", "descriptor_cost", "knn_cost",
+           "roof_fraction"]
+
+F4 = 4  # bytes per float32
+
+
+def best_rate(fn, units: float, repeats: int = 3) -> float:
+    """``units`` per second of ``fn()``, best of ``repeats`` after a warm-up."""
+    fn()
+    best = 0.0
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        best = max(best, units / (time.perf_counter() - t))
+    return best
+
+
+def gemm_flops(n: int = 2048, repeats: int = 5) -> float:
+    """FLOP/s of an ``n x n`` float32 ``torch.mm``."""
+    import torch
+
+    a, b = torch.rand(n, n), torch.rand(n, n)
+    return best_rate(lambda: torch.mm(a, b), 2.0 * n**3, repeats)
+
+
+def memory_bandwidth(mb: int = 512, repeats: int = 5) -> dict:
+    """Bytes moved per second: copy (read + write) and triad (2 reads + write)."""
+    n = mb * 2**20 // 8
+    a, b, c = np.ones(n), np.ones(n), np.ones(n)
+    copy = best_rate(lambda: np.copyto(b, a), 2.0 * 8 * n, repeats)
+
+    def triad():
+        np.multiply(c, 3.0, out=a)
+        np.add(a, b, out=a)
+
+    # numpy's triad is two passes: c -> a, then a + b -> a (5 array passes).
+    tri = best_rate(triad, 5.0 * 8 * n, repeats)
+    return {"copy": copy, "triad": tri, "best": max(copy, tri)}
+
+
+def measure_ceilings(quick: bool = False) -> dict:
+    """``{"peak": FLOP/s, "bandwidth": B/s, "copy", "triad", "stream_mb", "gemm_n"}``."""
+    mb, n = (128, 1024) if quick else (512, 2048)
+    bw = memory_bandwidth(mb, 3 if quick else 5)
+    return {"peak": gemm_flops(n, 3 if quick else 5), "bandwidth": bw["best"],
+            "copy": bw["copy"], "triad": bw["triad"], "stream_mb": mb, "gemm_n": n}
+
+
+def descriptor_cost(module, cell_size: int = 50) -> dict:
+    """``{"flops", "bytes", "note"}`` per cell of a descriptor module as run."""
+    from asas_torch.descriptors.complexity import implemented_ops
+
+    cell_bytes = cell_size * cell_size * F4
+    out_bytes = module.out_dim * F4
+    if module.name == "hog":
+        from asas_torch.descriptors.hog import hog_scale_sizes
+
+        sizes = hog_scale_sizes(cell_size, module.scales, module.resize)
+        moved = cell_bytes + sum(2 * m * cell_size * F4 + m * m * F4 for m in sizes if m != cell_size) + out_bytes
+        note = "input, each resized scale written and read once, output"
+    else:
+        # the responses as run: every filter's output written once and read once
+        n_out = module.mr8.kernels.shape[0] if module.name == "textons" else module.out_dim
+        moved = cell_bytes + 2 * n_out * cell_bytes + out_bytes
+        note = "input, every filter response written and read once, output"
+    return {"flops": float(implemented_ops(module, cell_size)), "bytes": float(moved), "note": note}
+
+
+def knn_cost(n_library: int, dim: int = 32, block: int = 512) -> dict:
+    """``{"flops", "bytes", "note"}`` per query of the exact k-NN search."""
+    flops = 2.0 * dim * n_library + 3.0 * n_library  # distance GEMM + norms and the group minima pass
+    moved = dim * F4 + n_library * dim * F4 / block + n_library * F4 * 2
+    return {"flops": flops, "bytes": moved,
+            "note": f"query, the library once per {block}-query block, the distance block written and read"}
+
+
+def roof_fraction(flops: float | None, moved: float, per_s: float, peak: float, bandwidth: float) -> dict:
+    """Achieved GFLOP/s, GB/s and the share of the bounding ceiling
+    (``bound``: "bandwidth" for a stage without FLOPs, else the roof)."""
+    gbs = moved * per_s / 1e9
+    if flops is None:
+        return {"gflops": None, "gbs": gbs, "intensity": None, "fraction": gbs * 1e9 / bandwidth,
+                "bound": "bandwidth"}
+    intensity = flops / moved
+    gfs = flops * per_s / 1e9
+    roof = min(peak, bandwidth * intensity)
+    return {"gflops": gfs, "gbs": gbs, "intensity": intensity, "fraction": gfs * 1e9 / roof,
+            "bound": "GEMM peak" if roof == peak else "bandwidth"}
