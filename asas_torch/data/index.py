@@ -57,13 +57,9 @@ starting ``MAST`` or ``MCZ`` (Mastcam-Z) -> MASTCAM; any other id -> OTHER; no
 id (PNG / JPEG / TIFF) -> null. So ``NAV_RIGHT_B`` and ``NAVCAM_LEFT`` are
 NAVCAM, ``RHAZ_LEFT_B`` and ``FRONT_HAZCAM_RIGHT`` are HAZCAM.
 
-The ``where`` language (:func:`parse_where`, defined in :mod:`asas_torch.data.where`): clauses joined by ``and``,
-each ``FIELD OP VALUE`` (OP one of ``= == != < <= > >=``), ``FIELD between A
-and B`` (inclusive) or ``FIELD in (A, B, ...)``. FIELD is an index column;
-values are numbers, bare words (``NAV_RIGHT_B``, ``2022-03-24``) or quoted
-strings (``'...'`` or ``"..."``); ``readable`` takes ``true`` / ``false``.
-Keywords and string comparisons ignore case. A row whose FIELD is null
-matches no clause on it (``!=`` included). No Python is evaluated.
+:func:`select` filters with the ``where`` language of
+:mod:`asas_torch.data.where` (for example ``camera=NAVCAM and sol between
+100 and 200``) over the columns above; no Python is evaluated.
 
 Example:
     >>> from asas_torch.data.index import build_index, read_index, select
