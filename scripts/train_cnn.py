@@ -39,7 +39,8 @@ from asas_torch.classify.knn import KNNClassifier  # noqa: E402
 from asas_torch.classify.metrics import confusion_matrix, summarize  # noqa: E402
 from asas_torch.classify.svm import SVMClassifier  # noqa: E402
 from asas_torch.config import Config  # noqa: E402
-from asas_torch.data.cells import load_cell_folder  # noqa: E402
+from asas_torch.data.cells import LabelledCells  # noqa: E402
+from asas_torch.data.dataset import CellFolder  # noqa: E402
 from asas_torch.descriptors.registry import build_descriptor, describe  # noqa: E402
 
 CLASSES = ["sand", "bedrock", "gravel"]
@@ -52,13 +53,10 @@ VARIANTS = {
 }
 
 
-def sol_of(scene: str) -> int:
-    """The sol of a MarsScapes scene name ``<sol>_<n>``."""
-    return int(str(scene).split("_")[0])
-
-
 def sol_split(cells, cut: int):
-    sols = np.array([sol_of(g) for g in cells.groups])
+    if cells.sols is None or any(s is None for s in cells.sols):
+        raise SystemExit("--cells: every cell needs a sol (the manifest's sol column or a Mars-style file name)")
+    sols = np.array(cells.sols)
     train, test = cells.subset(torch.as_tensor(sols < cut)), cells.subset(torch.as_tensor(sols >= cut))
     for name, part in (("train", train), ("test", test)):
         missing = [c for c, n in part.counts().items() if n == 0]
@@ -100,10 +98,10 @@ def classical(train, test, cfg) -> dict:
 
 
 def train_cnn(train, test, augment, args, log_dir: Path, preprocess: dict) -> tuple[CNNClassifier, dict]:
-    sols = [sol_of(g) for g in train.groups]
     t0 = time.perf_counter()
-    clf = CNNClassifier(epochs=args.epochs, augment=augment, seed=args.seed, log_dir=str(log_dir)).fit(
-        train.cells, train.labels, len(CLASSES), groups=sols, classes=CLASSES, preprocess_config=preprocess)
+    # Validation holds out whole sols of the training cells.
+    clf = CNNClassifier(epochs=args.epochs, augment=augment, seed=args.seed, log_dir=str(log_dir)).fit_folder(
+        train, group_by="sol", preprocess_config=preprocess)
     fit_s = time.perf_counter() - t0
     m = scored(test.labels, clf.predict(test.cells))
     m.update(cells_per_s_end_to_end=rate(clf.predict, test.cells), fit_s=fit_s, best_epoch=clf.best_epoch_,
@@ -149,7 +147,7 @@ def main(argv=None) -> int:
         torch.set_num_threads(args.threads)
 
     cfg = Config()
-    cells = load_cell_folder(args.cells, classes=CLASSES)
+    cells = LabelledCells.from_folder(CellFolder(args.cells, classes=CLASSES))
     train, test, sols = sol_split(cells, args.cut)
     print(f"sol split at {args.cut}: train {len(train)} cells {train.counts()} (sols {sols.min()}-{args.cut - 1}), "
           f"test {len(test)} {test.counts()} ({100 * len(test) / len(cells):.1f} %)", flush=True)

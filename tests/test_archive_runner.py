@@ -96,6 +96,7 @@ def test_runners_and_batchings_give_the_same_rows(library, archive, tmp_path):
     b = _run(archive, library, tmp_path / "b", num_workers=2, batch_cells=20, partition_size=1)
     c = _run(archive, library, tmp_path / "c", batch_cells=7, overlays=False)
     assert (a.images, a.cells, len(a.skipped)) == (b.images, b.cells, len(b.skipped)) == (3, 54, 1)
+    assert (c.images, c.cells, len(c.skipped)) == (3, 54, 1)
     assert (a.partitions, b.partitions, b.engine, a.engine) == (1, 4, "pool", "in-process")
     assert _rows(tmp_path / "a") == _rows(tmp_path / "b") == _rows(tmp_path / "c")
     assert sorted(p.name for p in (tmp_path / "b" / "overlays").glob("*.png")) == sorted(
@@ -122,6 +123,34 @@ def test_classify_products_equals_classifying_each_image(library, archive):
         np.testing.assert_allclose(im["confidence"], conf.numpy())
         np.testing.assert_array_equal(im["origins"], tiles.origins.numpy())
         assert im["meta"]["product_id"] == Path(p).stem
+
+
+def test_settings_take_exactly_one_library_or_model(library, archive, tmp_path):
+    from asas_torch.classify.cnn import CNNClassifier
+
+    settings = ArchiveSettings(library=library, out_dir="unused")
+    assert settings.model is None and settings.source is library
+    assert settings.names == list(library.classes) + ["unknown"]
+    cnn = CNNClassifier()  # the type is what is checked here; see test_classify_cnn.py for a trained one
+    assert ArchiveSettings(model=cnn, out_dir="unused").source is cnn
+    with pytest.raises(TypeError, match="exactly one of library .* and model .*; got both"):
+        ArchiveSettings(library=library, model=cnn, out_dir="unused")
+    with pytest.raises(TypeError, match="got neither"):
+        ArchiveSettings(out_dir="unused")
+    with pytest.raises(TypeError, match="library: expected a TerrainLibrary, got CNNClassifier; a trained CNN goes "
+                                        "to model="):
+        ArchiveSettings(library=cnn, out_dir="unused")
+    with pytest.raises(TypeError, match="model: expected a CNNClassifier, got TerrainLibrary; a terrain library goes "
+                                        "to library="):
+        ArchiveSettings(model=library, out_dir="unused")
+    with pytest.raises(TypeError, match="out_dir: required"):
+        ArchiveSettings(library=library)
+    # classify_archive checks the same before it touches the output folder.
+    with pytest.raises(TypeError, match="got neither"):
+        classify_archive(archive, out_dir=tmp_path / "none", progress=False)
+    with pytest.raises(ValueError, match="out_dir: required"):
+        classify_archive(archive, library, progress=False)
+    assert not (tmp_path / "none").exists()
 
 
 def test_parquet_parts_follow_the_schema(library, archive, tmp_path):

@@ -5,6 +5,7 @@ determinism, checksummed checkpoint and ``asas classify --model``."""
 import json
 import shutil
 
+import numpy as np
 import pytest
 import torch
 
@@ -180,6 +181,33 @@ def test_seeded_fit_is_deterministic(fitted, synthetic):
     assert not torch.equal(other.predict_proba(synthetic.cells), fitted.predict_proba(synthetic.cells))
 
 
+def test_fit_folder_equals_fit_on_the_stacked_cells_with_their_sols(tmp_path):
+    # A cell folder with Mars-style names and no manifest: 3 sols, 6 scenes.
+    from PIL import Image
+
+    from asas_torch.data.dataset import CellFolder
+
+    rng = np.random.default_rng(0)
+    for i in range(24):
+        cls = ("sand", "gravel")[i % 2]
+        pixels = rng.integers(0, 256, (16, 16)) if cls == "gravel" else np.full((16, 16), 100 + i)
+        (tmp_path / cls).mkdir(exist_ok=True)
+        Image.fromarray(pixels.astype(np.uint8)).save(tmp_path / cls / f"ms_{10 + i % 3}_{i % 6}_x{i:04d}_y0000_s16.png")
+    folder = CellFolder(tmp_path, classes=["sand", "gravel"], manifest=None)
+    params = dict(epochs=1, batch_size=8, width=4, val_fraction=0.3, seed=1)
+    a = CNNClassifier(**params).fit_folder(folder)
+    stacked = torch.stack([folder[i][0] for i in range(len(folder))])
+    b = CNNClassifier(**params).fit(stacked, folder.targets, 2, groups=folder.sols, classes=folder.classes)
+    assert all(torch.equal(v, b.model_.state_dict()[k]) for k, v in a.model_.state_dict().items())
+    assert a.classes == ["sand", "gravel"] and a.n_val_ == b.n_val_ > 0
+    assert len(set(folder.sols)) == 3 and len(set(folder.groups)) == 6
+    c = CNNClassifier(**params).fit_folder(folder, group_by="scene")
+    d = CNNClassifier(**params).fit(stacked, folder.targets, 2, groups=folder.groups, classes=folder.classes)
+    assert torch.equal(c.predict_proba(stacked), d.predict_proba(stacked))
+    with pytest.raises(ValueError, match="group_by: 'camera' is not one of sol, scene"):
+        CNNClassifier(**params).fit_folder(folder, group_by="camera")
+
+
 def test_tensorboard_curves(synthetic, tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -276,7 +304,7 @@ def test_classify_with_model_end_to_end(fitted, archive, tmp_path):
     assert ((rows["confidence"] > 1 / 3 - 1e-6) & (rows["confidence"] <= 1)).all()
     assert len(list((out / "overlays").glob("*.png"))) == 2
     # The labels are the CNN's own on the same preprocessed cells.
-    engine = Engine(ArchiveSettings(library=CNNClassifier.load(ckpt), out_dir=str(out), overlays=False))
+    engine = Engine(ArchiveSettings(model=CNNClassifier.load(ckpt), out_dir=str(out), overlays=False))
     assert engine.model is not None and engine.descriptor is None and engine.classifier is None
     images, _, _ = classify_products(sorted(str(p) for p in archive.iterdir()), engine)
     for im in images:
@@ -285,6 +313,32 @@ def test_classify_with_model_end_to_end(fitted, archive, tmp_path):
         assert (im["labels"] == want).all()
         got = rows[rows["path"].str.endswith(im["path"].split("/")[-1])].sort_values(["row", "col"])
         assert list(got["label"]) == [CLASSES[i] for i in want]
+
+
+def test_classify_archive_takes_the_cnn_as_model(fitted, archive, tmp_path):
+    # The explicit slot: classify_archive(model=...) gives the CLI's rows, in
+    # this process and in a pool of workers; a CNN in the library slot is refused.
+    from asas_torch.archive import classify_archive
+    from asas_torch.archive.writers import read_cells
+    from asas_torch.cli import main
+
+    ckpt = fitted.save(tmp_path / "cnn.ckpt")
+    assert main(["classify", str(archive), "--model", str(ckpt), "--out", str(tmp_path / "cli"), "--workers", "0",
+                 "--no-overlays"]) == 0
+
+    def rows(out):
+        t = read_cells(out).to_pandas()
+        return sorted(map(tuple, t[["path", "row", "col", "label", "confidence"]].astype(str).values.tolist()))
+
+    s = classify_archive(archive, out_dir=tmp_path / "api", model=fitted, progress=False, overlays=False,
+                         batch_cells=7)
+    p = classify_archive(archive, out_dir=tmp_path / "pool", model=fitted, progress=False, overlays=False,
+                         num_workers=2, partition_size=1)
+    assert (s.images, s.cells, p.engine) == (2, 36, "pool")
+    assert rows(tmp_path / "api") == rows(tmp_path / "cli") == rows(tmp_path / "pool")
+    with pytest.raises(TypeError, match="library: expected a TerrainLibrary, got CNNClassifier; a trained CNN "
+                                        "goes to model="):
+        classify_archive(archive, fitted, tmp_path / "x", progress=False)
 
 
 def test_classify_model_errors_are_named(fitted, archive, tmp_path, capsys):

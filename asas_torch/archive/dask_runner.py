@@ -1,8 +1,8 @@
 """Archive runs on a Dask cluster (``pip install -e ".[dask]"``).
 
 Each partition is one task, :func:`~asas_torch.archive.engine.run_partition`,
-the same function the local runners call. The settings (the library
-included) are scattered to every worker once; a worker builds its engine
+the same function the local runners call. The settings (the library, or
+the CNN model, included) are scattered to every worker once; a worker builds its engine
 from them once and then classifies partition after partition, writing each
 part file itself (the output folder must be on storage that every worker
 and this process see: a shared filesystem on a cluster). Only small

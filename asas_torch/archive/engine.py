@@ -10,9 +10,10 @@ process pool and the Dask runner all call :func:`run_partition`; only the
 dispatch differs (:mod:`asas_torch.archive.runner`,
 :mod:`asas_torch.archive.dask_runner`).
 
-:class:`ArchiveSettings` is everything a worker needs (the library included);
-it is sent to each worker once, and each process builds its
-:class:`Engine` (descriptor, classifier, overlay table) from it once.
+:class:`ArchiveSettings` is everything a worker needs (the library, or the
+CNN model, included); it is sent to each worker once, and each process
+builds its :class:`Engine` (descriptor and classifier, or the CNN; the
+overlay table) from it once.
 """
 
 from __future__ import annotations
@@ -37,24 +38,48 @@ from .overlays import overlay_indexed, overlay_name, small_cells
 from .products import ProductDataset, prefetched
 from .writers import cells_table, write_part
 
-__all__ = ["ArchiveSettings", "Partition", "PartitionReport", "Engine", "engine_for", "classify_products",
+__all__ = ["ArchiveSettings", "check_classifier", "Partition", "PartitionReport", "Engine", "engine_for", "classify_products",
            "run_partition", "tune_malloc"]
 
 #: Overlays waiting for the writer thread at most (bounds memory).
 _MAX_PENDING_OVERLAYS = 32
 
 
+def check_classifier(library, model) -> None:
+    """Refuse anything but exactly one of a :class:`TerrainLibrary`
+    (``library``) and a :class:`CNNClassifier` (``model``).
+
+    Raises:
+        TypeError: naming the argument and what was wrong.
+    """
+    if (library is None) == (model is None):
+        raise TypeError("give exactly one of library (a TerrainLibrary) and model (a CNNClassifier); got "
+                        + ("both" if library is not None else "neither"))
+    if library is not None and not isinstance(library, TerrainLibrary):
+        hint = "; a trained CNN goes to model=" if isinstance(library, CNNClassifier) else ""
+        raise TypeError(f"library: expected a TerrainLibrary, got {type(library).__name__}{hint}")
+    if model is not None and not isinstance(model, CNNClassifier):
+        hint = "; a terrain library goes to library=" if isinstance(model, TerrainLibrary) else ""
+        raise TypeError(f"model: expected a CNNClassifier, got {type(model).__name__}{hint}")
+
+
 @dataclass
 class ArchiveSettings:
     """What every worker of a run needs; sent to each worker once.
 
-    ``library`` is a :class:`TerrainLibrary`, or a trained CNN
-    (:meth:`CNNClassifier.load`, ``asas classify --model``), which carries
-    the class names, preprocessing and reference mean a run reads from a
-    library and classifies the cells itself (:attr:`model`)."""
+    Exactly one of ``library`` and ``model`` classifies the run's cells:
+    ``library``, a :class:`TerrainLibrary` (its descriptor, then k-NN or SVM
+    with intensity thresholding, :class:`TerrainClassifier`), or ``model``, a
+    trained CNN (:meth:`CNNClassifier.load`, ``asas classify --model``) that
+    reads the cells themselves. Either carries the class names, the
+    preprocessing and the reference mean a run needs (:attr:`source`).
 
-    library: TerrainLibrary | CNNClassifier
-    out_dir: str
+    Raises:
+        TypeError: both or neither given, or one of another type (named).
+    """
+
+    library: TerrainLibrary | None = None
+    out_dir: str = ""
     classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
     read: object | None = None
@@ -70,17 +95,24 @@ class ArchiveSettings:
     tune_malloc: bool = False
     #: Identity of the run: engines are cached per process under it.
     token: str = field(default_factory=lambda: uuid.uuid4().hex)
+    #: The CNN that classifies this run's cells instead of a library.
+    model: CNNClassifier | None = None
+
+    def __post_init__(self):
+        check_classifier(self.library, self.model)
+        if not self.out_dir:
+            raise TypeError("ArchiveSettings.out_dir: required (the run's output folder)")
 
     @property
-    def model(self) -> CNNClassifier | None:
-        """The CNN that classifies this run's cells (None: the library's
-        descriptor and classifier do)."""
-        return self.library if isinstance(self.library, CNNClassifier) else None
+    def source(self) -> TerrainLibrary | CNNClassifier:
+        """What the run classifies with: its class names, preprocessing
+        (``preprocess_config``) and ``reference_mean``."""
+        return self.model if self.model is not None else self.library
 
     @property
     def names(self) -> list[str]:
         """Class names by label index; the last is "unknown"."""
-        return list(self.library.classes) + ["unknown"]
+        return list(self.source.classes) + ["unknown"]
 
 
 @dataclass
@@ -141,9 +173,10 @@ class Engine:
         else:
             self.descriptor = descriptor_for(lib)
             self.classifier = TerrainClassifier.from_config(lib, settings.classifier, method=settings.method).refresh()
-        self.n_classes = len(lib.classes)
+        classes = settings.source.classes
+        self.n_classes = len(classes)
         self.names = settings.names
-        self.levels, self.colours = indexed_palette(lib.classes)
+        self.levels, self.colours = indexed_palette(classes)
         self.factor = max(1, int(round(1.0 / settings.overlay_scale)))
 
     def describe_classify(self, cells: torch.Tensor, stage_s: dict) -> tuple[np.ndarray, np.ndarray]:
@@ -191,7 +224,6 @@ def tune_malloc() -> bool:
         return False
 
 
-
 def engine_for(settings: ArchiveSettings) -> Engine:
     """This process's engine for the run ``settings.token`` (built once)."""
     engine = _ENGINES.get(settings.token)
@@ -220,7 +252,7 @@ def classify_products(items: Sequence, engine: Engine, overlay_dir: str | Path |
 
     s = engine.settings
     stage = {"load": 0.0, "describe": 0.0, "classify": 0.0, "write": 0.0}
-    dataset = ProductDataset(items, s.preprocess, s.read, s.library.reference_mean)
+    dataset = ProductDataset(items, s.preprocess, s.read, s.source.reference_mean)
     images: list[dict] = []
     skipped: list[tuple[str, str]] = []
     group: list = []

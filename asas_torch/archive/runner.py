@@ -32,11 +32,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from asas_torch.classify.cnn import CNNClassifier
 from asas_torch.classify.library import TerrainLibrary
 from asas_torch.data.discover import ArchiveError, find_images
 from asas_torch.machine import default_workers
 
-from .engine import ArchiveSettings, Partition, PartitionReport, run_partition
+from .engine import ArchiveSettings, Partition, PartitionReport, check_classifier, run_partition
 from asas_torch.atomic import atomic_write_text
 
 from .writers import FORMATS, archive_totals, clean_temporaries, done_keys, merge_csv, part_infos, write_skipped
@@ -147,7 +148,7 @@ def _run_in_process(partitions, settings, on_report, on_product):
 def _run_pool(partitions, settings, workers, on_report):
     from concurrent.futures import as_completed
 
-    # Fork: the settings (library included) reach each worker once, without
+    # Fork: the settings (library or model included) reach each worker once, without
     # pickling, and no interpreter start-up is paid.
     ctx = multiprocessing.get_context("fork")
     with ProcessPoolExecutor(max_workers=min(workers, len(partitions)), mp_context=ctx, initializer=_pool_init,
@@ -184,8 +185,8 @@ def _reset(out: Path) -> None:
 
 def classify_archive(
     inputs: Any,
-    library: TerrainLibrary,
-    out_dir: str | Path,
+    library: TerrainLibrary | None = None,
+    out_dir: str | Path | None = None,
     classifier_config=None,
     preprocess_config=None,
     batch_cells: int = 2048,
@@ -203,6 +204,7 @@ def classify_archive(
     client=None,
     config=None,
     torch_threads: int = 0,
+    model: CNNClassifier | None = None,
 ) -> ArchiveSummary:
     """Classify every product of an archive; see the module docstring.
 
@@ -210,8 +212,8 @@ def classify_archive(
         inputs: folders, globs, files or a list of them (``find_images``), e.g.
             the paths an index selected.
         library: the :class:`TerrainLibrary` (its descriptor config, texton
-            dictionary and reference mean are used).
-        out_dir: output folder (created; must not be a file).
+            dictionary and reference mean are used); None with ``model``.
+        out_dir: output folder (created; must not be a file); required.
         classifier_config: :class:`~asas_torch.config.ClassifierConfig`.
         preprocess_config: :class:`~asas_torch.config.PreprocessConfig`; its
             cell size and normalisation are taken from the library when the
@@ -236,6 +238,10 @@ def classify_archive(
             ``config.yaml`` beside the outputs.
         torch_threads: torch threads per worker (0: one with workers or a
             client, else torch's choice).
+        model: a trained :class:`CNNClassifier` that classifies the cells
+            instead of a library (``asas classify --model``); its class
+            names, preprocessing and reference mean are used. Give exactly
+            one of ``library`` and ``model``.
 
     Returns:
         :class:`ArchiveSummary` (also written to ``summary.json``).
@@ -244,11 +250,17 @@ def classify_archive(
         ArchiveError: an input names nothing, ``out_dir`` is a file, or
             another run holds the output folder.
         ValueError: a bad argument (named).
+        TypeError: not exactly one of ``library`` and ``model``, or one of
+            another type (:func:`~asas_torch.archive.engine.check_classifier`).
     """
     from tqdm import tqdm
 
     from asas_torch.config import ClassifierConfig, PreprocessConfig, from_dict
 
+    if out_dir is None:
+        raise ValueError("out_dir: required (the output folder)")
+    check_classifier(library, model)
+    source = model if model is not None else library
     if batch_cells <= 0:
         raise ValueError(f"batch_cells must be positive, got {batch_cells}")
     if num_workers < 0:
@@ -271,9 +283,10 @@ def classify_archive(
         paths = find_images(inputs, exclude=[out])
         ccfg = classifier_config or ClassifierConfig()
         pcfg = preprocess_config or PreprocessConfig()
-        if library.preprocess_config:
-            lib_p = from_dict(PreprocessConfig, library.preprocess_config, "library preprocess_config")
-            # Cells must be cut and normalised the way the library's were.
+        if source.preprocess_config:
+            lib_p = from_dict(PreprocessConfig, source.preprocess_config,
+                              f"{'model' if model is not None else 'library'} preprocess_config")
+            # Cells must be cut and normalised the way the library's (or the CNN's) were.
             pcfg = PreprocessConfig(far_field_fraction=pcfg.far_field_fraction, cell_size=lib_p.cell_size,
                                     intensity_normalization=lib_p.intensity_normalization)
         infos = part_infos(out)
@@ -285,7 +298,8 @@ def classify_archive(
         workers = 0 if client is not None else num_workers
         n_workers = _client_workers(client) if client is not None else workers
         threads = torch_threads or (1 if (client is not None or workers > 0) else 0)
-        settings = ArchiveSettings(library=library, out_dir=str(out.resolve()), classifier=ccfg, preprocess=pcfg,
+        settings = ArchiveSettings(library=library, model=model, out_dir=str(out.resolve()), classifier=ccfg,
+                                   preprocess=pcfg,
                                    read=read_config, method=method, unknown_below=float(unknown_below),
                                    batch_cells=int(batch_cells), overlays=overlays, overlay_scale=overlay_scale,
                                    output_format=output_format, torch_threads=threads)
@@ -324,7 +338,7 @@ def classify_archive(
         summary.seconds = time.perf_counter() - t0
         totals = archive_totals(part_infos(out, known=infos))
         summary.images, summary.cells = totals["images"], totals["cells"]
-        names = list(library.classes) + (["unknown"] if unknown_below > 0 else [])
+        names = list(source.classes) + (["unknown"] if unknown_below > 0 else [])
         summary.class_counts = {n: totals["class_counts"].get(n, 0) for n in names}
         for n, v in totals["class_counts"].items():
             summary.class_counts.setdefault(n, v)

@@ -6,8 +6,6 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
-import torch
-
 from .library import TerrainLibrary, file_sha256
 
 __all__ = ["build_library", "library_from_cells"]

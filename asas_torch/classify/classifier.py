@@ -45,6 +45,17 @@ def descriptor_for(library: TerrainLibrary):
 class TerrainClassifier:
     """Classify descriptors against a library (scikit-learn style predict).
 
+    Not a scikit-learn estimator, by design: its training data is the
+    :class:`TerrainLibrary` it is bound to (a live, mutable FIFO library,
+    passed at construction), not an ``X, y`` given to ``fit``; ``fit`` /
+    :meth:`refresh` take no data and re-learn only when the library changed,
+    and ``predict`` needs the cells' intensities beside the descriptors.
+    ``clone`` / ``GridSearchCV`` would copy or share that library, so they
+    are not offered. The estimators it wraps are scikit-learn classifiers
+    (:class:`~asas_torch.classify.svm.SVMClassifier`,
+    :class:`~asas_torch.classify.knn.KNNClassifier`); tune those, or the
+    whole harness (:func:`~asas_torch.classify.evaluate.evaluate`).
+
     Args:
         library: the :class:`TerrainLibrary`.
         k: neighbours (1 = NN).

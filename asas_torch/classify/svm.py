@@ -5,7 +5,10 @@ reference implementation; this wrapper standardises the descriptors (the 32
 bins differ in scale by orders of magnitude between sigma = 1 and 6), uses
 balanced class weights (the thesis scores the per-class average), and exposes
 the same ``fit`` / ``predict`` / ``predict_proba`` / ``predict_with_confidence``
-as :class:`~asas_torch.classify.knn.KNNClassifier`. ``predict_proba`` is a
+as :class:`~asas_torch.classify.knn.KNNClassifier`. It is a scikit-learn
+estimator (``BaseEstimator``, ``ClassifierMixin``), so ``clone``,
+``GridSearchCV`` (e.g. over ``C``) and ``cross_val_score`` work on it.
+``predict_proba`` is a
 softmax of the one-vs-rest decision values: a ranking score, not a calibrated
 probability (Platt scaling would refit the SVM five times); ``asas eval``
 calibrates it on grouped validation folds (:mod:`.calibration`).
@@ -17,6 +20,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from sklearn.base import BaseEstimator, ClassifierMixin
 
 __all__ = ["SVMClassifier", "SVM_KERNELS"]
 
@@ -29,8 +33,13 @@ def _np(x: Any, dtype=np.float64) -> np.ndarray:
     return np.asarray(x, dtype=dtype)
 
 
-class SVMClassifier:
-    """Standardised multi-class SVM (scikit-learn estimator style).
+class SVMClassifier(ClassifierMixin, BaseEstimator):
+    """Standardised multi-class SVM, a scikit-learn classifier.
+
+    ``__init__`` only stores the parameters (``fit`` checks them); ``fit``
+    learns ``model_`` (the scaler + SVC pipeline, None for one class),
+    ``n_classes_``, ``classes_`` (the label indices ``0..n_classes_-1``) and
+    ``present_`` (the labels seen).
 
     Args:
         kernel: ``"linear"`` (the panorama-grouped sweep's choice,
@@ -66,6 +75,7 @@ class SVMClassifier:
         if Xn.ndim != 2 or Xn.shape[0] != yn.shape[0]:
             raise ValueError(f"X: expected (N, D) with N = {yn.shape[0]} labels, got shape {Xn.shape}")
         self.n_classes_ = int(yn.max()) + 1 if n_classes is None else int(n_classes)
+        self.classes_ = np.arange(self.n_classes_)
         self.present_ = np.unique(yn)
         if self.present_.size == 1:
             # One class only: SVC refuses; every prediction is that class.

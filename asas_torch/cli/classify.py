@@ -1,4 +1,5 @@
-"""``asas classify``: batch-classify an archive of rover products against a library."""
+"""``asas classify``: batch-classify an archive of rover products against a
+library (``--library``) or with a trained CNN (``--model``)."""
 
 from __future__ import annotations
 
@@ -77,10 +78,11 @@ def run(args: argparse.Namespace) -> int:
     inputs = _inputs(args)
     if args.model and args.library:
         raise CLIError("give --library or --model, not both")
+    lib = model = None
     if args.model:
         from asas_torch.classify.cnn import CNNClassifier
 
-        lib = CNNClassifier.load(args.model)  # stands in for the library (ArchiveSettings.model)
+        model = CNNClassifier.load(args.model)
     else:
         lib = TerrainLibrary.load(args.library or "checkpoints/hog.pt")
     unknown = args.unknown_below if args.unknown_below is not None else cfg.pipeline.cell_unknown_threshold
@@ -95,7 +97,7 @@ def run(args: argparse.Namespace) -> int:
             num_workers=workers, overlays=not args.no_overlays, overlay_scale=args.overlay_scale,
             resume=not args.restart, unknown_below=unknown, method=args.method, read_config=cfg.read,
             output_format=args.format, partition_size=args.partition_size, client=client, config=cfg,
-            torch_threads=threads,
+            torch_threads=threads, model=model,
         )
     finally:
         if client is not None:

@@ -48,24 +48,19 @@ def _positive_epochs(text: str) -> int:
     return value
 
 
-def _load_test(root: str, classes: list[str]):
-    """Test cells in the training class order; a class whose folder is
-    missing or empty simply has no test cells (its accuracy is null)."""
-    import dataclasses
-    from pathlib import Path
+def _load_cells(root: str, classes: list[str], option: str, allow_empty: bool = False):
+    """The labelled cells of ``root`` in the order of ``classes``, read
+    through the one cell-folder dataset
+    (:class:`~asas_torch.data.dataset.CellFolder`). With ``allow_empty`` (the
+    test cells) a class whose folder is missing or empty simply has no cells
+    (its accuracy is null)."""
+    from asas_torch.data.cells import LabelledCells
+    from asas_torch.data.dataset import CellFolder, CellFolderError
 
-    import torch
-
-    from asas_torch.data.cells import CELL_SUFFIXES, load_cell_folder
-
-    base = Path(root)
-    present = [c for c in classes if (base / c).is_dir()
-               and any(p.suffix.lower() in CELL_SUFFIXES for p in (base / c).iterdir())]
-    if not present:
-        raise CLIError(f"--test {root}: none of the classes {', '.join(classes)} has a folder with images")
-    cells = load_cell_folder(base, classes=present)
-    remap = torch.tensor([classes.index(c) for c in present], dtype=torch.int64)
-    return dataclasses.replace(cells, labels=remap[cells.labels], classes=list(classes))
+    try:
+        return LabelledCells.from_folder(CellFolder(root, classes=classes, allow_empty=allow_empty))
+    except CellFolderError as exc:
+        raise CLIError(f"{option} {exc}") from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -74,7 +69,6 @@ def run(args: argparse.Namespace) -> int:
     from asas_torch.classify.evaluate import ALL_METHODS, REQUIRED_METHODS, EvalSetup, evaluate, write_outputs
     from asas_torch.classify.thresholding import THESIS_JPL_THRESHOLD
     from asas_torch.config import to_dict
-    from asas_torch.data.cells import load_cell_folder
     from asas_torch.descriptors.registry import build_descriptor
 
     from asas_torch.cli import output_folder
@@ -88,8 +82,8 @@ def run(args: argparse.Namespace) -> int:
     bad = [m for m in methods if m not in ALL_METHODS]
     if bad:
         raise CLIError(f"--methods: {', '.join(bad)} unknown; allowed: {', '.join(ALL_METHODS)}")
-    train = load_cell_folder(args.train, classes=classes)
-    test = _load_test(args.test, classes) if args.test else None
+    train = _load_cells(args.train, classes, "--train")
+    test = _load_cells(args.test, classes, "--test", allow_empty=True) if args.test else None
     rules = [(r.source, r.target, THESIS_JPL_THRESHOLD if r.threshold is None else r.threshold)
              for r in cfg.classifier.it_rules]
     setup = EvalSetup(

@@ -10,6 +10,7 @@ from asas_torch.data.cells import (
     normalize_cells_by_group,
     reference_mean_of,
 )
+from asas_torch.data.dataset import CellFolder
 from asas_torch.data.discover import ArchiveError, find_images
 from asas_torch.data.preprocess import (
     Cells,
@@ -29,6 +30,7 @@ from asas_torch.data.synthetic import (
 )
 
 __all__ = [
+    "CellFolder",
     "ArchiveError",
     "find_images",
     "CellFolderError",

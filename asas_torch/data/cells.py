@@ -1,10 +1,13 @@
 """Labelled-cell folders (``<root>/<class>/*.png``, the ImageFolder layout of
-``../shared/data/mars/cells``) into tensors, labels and source groups.
+``../shared/data/mars/cells``) read into tensors, labels and source groups
+(:class:`LabelledCells`), and the per-group intensity normalisation.
 
-Each cell's *group* is the source image (scene) it was cut from. Groups matter
-twice: intensity normalisation of pre-cut cells is done per group (SPEC.md:
-never per cell, which would erase the brightness that intensity thresholding
-uses), and honest train/test splits keep groups apart.
+Listing a folder (classes, files, the manifest's groups and sols) is
+:class:`~asas_torch.data.dataset.CellFolder`'s; this module reads a whole
+:class:`CellFolder` at once (:meth:`LabelledCells.from_folder`,
+:func:`load_cell_folder`). Intensity normalisation of pre-cut cells is done
+per group, the source image (SPEC.md: never per cell, which would erase the
+brightness that intensity thresholding uses).
 
 Example:
     >>> from asas_torch.data.cells import load_cell_folder, normalize_cells_by_group, reference_mean_of
@@ -14,9 +17,6 @@ Example:
 
 from __future__ import annotations
 
-import csv
-import os
-import re
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -26,7 +26,14 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from asas_torch.data.readers import PIL_SUFFIXES, read_image
+from asas_torch.data.dataset import (
+    CELL_SUFFIXES,
+    CellFolder,
+    CellFolderError,
+    find_manifest,
+    group_from_filename,
+    sol_from_filename,
+)
 
 __all__ = [
     "LabelledCells",
@@ -37,16 +44,9 @@ __all__ = [
     "sol_from_filename",
     "CellFolderError",
     "find_manifest",
+    "CellFolder",
+    "CELL_SUFFIXES",
 ]
-
-#: Mars cell names: ``ms_<sol>_<n>_x<XXXX>_y<YYYY>_s<size>.png``.
-_MARS_NAME = re.compile(r"^ms_(\d+)_(\d+)_x\d+_y\d+_s\d+$")
-#: Cell file suffixes read from class folders.
-CELL_SUFFIXES = PIL_SUFFIXES
-
-
-class CellFolderError(ValueError):
-    """A labelled-cell folder is missing, empty or inconsistent."""
 
 
 @dataclass
@@ -97,62 +97,58 @@ class LabelledCells:
             sols=None if self.sols is None else [self.sols[i] for i in ids],
         )
 
+    @classmethod
+    def from_folder(cls, folder: CellFolder, num_threads: int = 4, progress: bool | None = None) -> "LabelledCells":
+        """Every cell of ``folder`` read at once (the stacked items of the
+        :class:`~asas_torch.data.dataset.CellFolder`, without its transforms).
 
-def group_from_filename(name: str) -> str:
-    """The source group of a cell file without a manifest: ``<sol>_<n>`` for a
-    Mars-style name ``ms_<sol>_<n>_x..._y..._s50.png``, else the file stem."""
-    stem = Path(name).stem
-    m = _MARS_NAME.match(stem)
-    return f"{m.group(1)}_{m.group(2)}" if m else stem
+        Args:
+            folder: the :class:`CellFolder` (or a ``subset`` of one).
+            num_threads: decoding threads.
+            progress: show a tqdm bar (None: only for thousands of files on a
+                terminal).
 
+        Raises:
+            CellFolderError: cells differ in size (naming the odd file).
+            ImageReadError: a cell file cannot be decoded (naming it).
+        """
+        files = [p for p, _ in folder.samples]
+        if progress is None:
+            progress = len(files) >= 2000
+        bar = tqdm(total=len(files), desc=f"cells {folder.root.name}", unit="cell", disable=None if progress else True)
 
-def sol_from_filename(name: str) -> int | None:
-    """The sol of a Mars-style cell name ``ms_<sol>_<n>_x..._y..._s50.png``, else None."""
-    m = _MARS_NAME.match(Path(name).stem)
-    return int(m.group(1)) if m else None
+        def _read(i: int) -> np.ndarray:
+            img = folder.image(i)
+            bar.update(1)
+            return img
 
-
-def find_manifest(root: Path, manifest) -> Path | None:
-    """The manifest of a cell folder: ``manifest="auto"`` looks for
-    ``manifest.csv`` in the folder and its parent; a path is taken as given
-    (an error naming it if missing); None / False / "none": no manifest."""
-    if manifest is None or manifest is False or manifest == "none":
-        return None
-    if manifest == "auto":
-        here = Path(os.path.abspath(root))
-        for cand in (here / "manifest.csv", here.parent / "manifest.csv"):
-            if cand.is_file():
-                return cand
-        return None
-    path = Path(manifest)
-    if not path.is_file():
-        raise CellFolderError(f"{path}: manifest file not found")
-    return path
-
-
-def _read_manifest(path: Path, column: str = "scene") -> dict[str, str]:
-    """Map of resolved cell path -> ``column`` (default the scene), from a
-    manifest with ``file`` and ``scene`` columns (``file`` relative to the
-    manifest's folder). A missing optional column gives an empty map."""
-    with open(path, newline="") as fh:
-        reader = csv.DictReader(fh)
-        cols = reader.fieldnames or []
-        if "file" not in cols or "scene" not in cols:
-            raise CellFolderError(f"{path}: a manifest needs 'file' and 'scene' columns; found {', '.join(cols)}")
-        if column not in cols:
-            return {}
-        base = Path(os.path.abspath(path.parent))
-        out = {}
-        for row in reader:
-            if row.get("file") and row.get("scene") and row.get(column):
-                out[os.path.normpath(base / row["file"])] = row[column]
-    return out
-
-
-def _list_class(folder: Path) -> list[Path]:
-    return sorted(
-        p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in CELL_SUFFIXES and not p.name.startswith(".")
-    )
+        try:
+            if num_threads > 1 and len(files) > 64:
+                with ThreadPoolExecutor(max_workers=num_threads) as pool:
+                    arrays = list(pool.map(_read, range(len(files))))
+            else:
+                arrays = [_read(i) for i in range(len(files))]
+        finally:
+            bar.close()
+        if not arrays:
+            raise CellFolderError(f"{folder.root}: no cells to read")
+        shape = arrays[0].shape
+        for p, a in zip(files, arrays):
+            if a.shape != shape:
+                raise CellFolderError(
+                    f"{p}: cell is {a.shape[0]}x{a.shape[1]} but {files[0].name} is {shape[0]}x{shape[1]}; "
+                    f"all cells of a folder must share one size"
+                )
+        cells = torch.from_numpy(np.stack(arrays)[:, None])
+        return cls(
+            cells=cells,
+            labels=torch.tensor(folder.targets, dtype=torch.int64),
+            classes=list(folder.classes),
+            files=list(folder.files),
+            groups=list(folder.groups),
+            intensities=cells.mean(dim=(1, 2, 3)),
+            sols=None if folder.sols is None else list(folder.sols),
+        )
 
 
 def load_cell_folder(
@@ -162,7 +158,9 @@ def load_cell_folder(
     num_threads: int = 4,
     progress: bool | None = None,
 ) -> LabelledCells:
-    """Load a labelled-cell folder ``<root>/<class>/*.png``.
+    """Load a labelled-cell folder ``<root>/<class>/*.png``: a
+    :class:`~asas_torch.data.dataset.CellFolder` read at once
+    (:meth:`LabelledCells.from_folder`).
 
     Args:
         root: the folder holding one sub-folder per class.
@@ -185,77 +183,7 @@ def load_cell_folder(
             (naming the odd file).
         ImageReadError: a cell file cannot be decoded (naming it).
     """
-    root = Path(root)
-    if not root.is_dir():
-        raise CellFolderError(f"{root}: cell folder not found")
-    if classes is None:
-        classes = sorted(p.name for p in root.iterdir() if p.is_dir() and not p.name.startswith("."))
-        if not classes:
-            raise CellFolderError(f"{root}: no class folders (expected <root>/<class>/*.png)")
-    classes = [str(c) for c in classes]
-    if len(set(classes)) != len(classes):
-        raise CellFolderError(f"{root}: duplicate class names in {classes}")
-
-    files: list[Path] = []
-    labels: list[int] = []
-    for k, name in enumerate(classes):
-        folder = root / name
-        if not folder.is_dir():
-            present = sorted(p.name for p in root.iterdir() if p.is_dir())
-            raise CellFolderError(f"{folder}: no folder for class {name!r}; folders present: {', '.join(present)}")
-        found = _list_class(folder)
-        if not found:
-            raise CellFolderError(
-                f"{folder}: class {name!r} has no images (looked for {', '.join(CELL_SUFFIXES)})"
-            )
-        files.extend(found)
-        labels.extend([k] * len(found))
-
-    if progress is None:
-        progress = len(files) >= 2000
-    bar = tqdm(total=len(files), desc=f"cells {root.name}", unit="cell", disable=None if progress else True)
-
-    def _read(p: Path) -> np.ndarray:
-        img = read_image(p)
-        bar.update(1)
-        return img
-
-    try:
-        if num_threads > 1 and len(files) > 64:
-            with ThreadPoolExecutor(max_workers=num_threads) as pool:
-                arrays = list(pool.map(_read, files))
-        else:
-            arrays = [_read(p) for p in files]
-    finally:
-        bar.close()
-
-    shape = arrays[0].shape
-    for p, a in zip(files, arrays):
-        if a.shape != shape:
-            raise CellFolderError(
-                f"{p}: cell is {a.shape[0]}x{a.shape[1]} but {files[0].name} is {shape[0]}x{shape[1]}; "
-                f"all cells of a folder must share one size"
-            )
-    cells = torch.from_numpy(np.stack(arrays)[:, None])
-
-    mpath = find_manifest(root, manifest)
-    scenes = _read_manifest(mpath) if mpath is not None else {}
-    groups = [scenes.get(os.path.normpath(os.path.abspath(p))) or group_from_filename(p.name) for p in files]
-    sol_map = _read_manifest(mpath, "sol") if mpath is not None else {}
-    sols = []
-    for p in files:
-        v = sol_map.get(os.path.normpath(os.path.abspath(p)))
-        sols.append(int(float(v)) if v not in (None, "") else sol_from_filename(p.name))
-
-    return LabelledCells(
-        cells=cells,
-        labels=torch.tensor(labels, dtype=torch.int64),
-        classes=classes,
-        files=[p.relative_to(root).as_posix() for p in files],
-        groups=groups,
-        intensities=cells.mean(dim=(1, 2, 3)),
-        sols=None if all(v is None for v in sols) else sols,
-    )
+    return LabelledCells.from_folder(CellFolder(root, classes, manifest), num_threads, progress)
 
 
 def reference_mean_of(cells) -> float:
