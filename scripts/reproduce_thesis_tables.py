@@ -82,7 +82,7 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
 
-    from asas_torch.classify.evaluate import ALL_METHODS, cross_validate
+    from asas_torch.classify.evaluate import cross_validate
     from asas_torch.data.cells import load_cell_folder
 
     cells_dir = Path(args.data) / "cells"
@@ -91,11 +91,19 @@ def main(argv=None) -> int:
         return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    chosen = {"intensity_normalization": "image", "hog_normalize": "none", "k": 25,
-              "it_rules": "gravel->bedrock", "svm_kernel": "rbf", "svm_C": 1.0}
+    # The settings are the panorama-grouped sweep's choices, read from its
+    # results; no copy of them lives here to go stale.
     sweep = out / "sweep_defaults.json"
-    if sweep.is_file():
-        chosen.update(json.loads(sweep.read_text()).get("chosen", {}))
+    if not sweep.is_file():
+        print(f"reproduce_thesis_tables: {sweep} not found; run `python scripts/sweep_defaults.py --out {out}` "
+              "first (the tables use the settings it chose)", file=sys.stderr)
+        return 2
+    chosen = json.loads(sweep.read_text()).get("chosen", {})
+    missing = [k for k in ("intensity_normalization", "hog_normalize", "k", "it_rules", "svm_kernel", "svm_C")
+               if k not in chosen]
+    if missing:
+        print(f"reproduce_thesis_tables: {sweep}: 'chosen' lacks {', '.join(missing)}", file=sys.stderr)
+        return 2
     rules = [tuple(r.split("->")) + (None,) for r in chosen["it_rules"].split(" + ")] if chosen["it_rules"] != "none" else []
     if not rules:  # the thesis's JPL rule, so k-NN+IT stays defined
         rules = [("gravel", "bedrock", None)]
@@ -208,7 +216,7 @@ def main(argv=None) -> int:
                         th = f" / {th14['knn_it'][i]}, {th16[i]}"
                     cells_md.append(pct(v) + th)
                 md.append(f"| {c} | " + " | ".join(cells_md) + " |")
-            md.append(f"| cells/s (classifier) | " + " | ".join(
+            md.append("| cells/s (classifier) | " + " | ".join(
                 f"{m['methods'][x]['cells_per_s']:,.0f}" if m["methods"][x]["cells_per_s"] else "-" for x in methods) + " |")
             dps = m.get("descriptor_cells_per_s")
             md.extend(["", f"Descriptor: {dps:,.0f} cells/s (measured under shared load). "
