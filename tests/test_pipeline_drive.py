@@ -22,6 +22,7 @@ from asas_torch.pipeline.drive import (
 from asas_torch.pipeline.adapters import FunctionClassifier
 from asas_torch.pipeline.step import RoverStep
 from asas_torch.traffic import TrafficabilityModel
+from asas_torch.traffic.logs import LogError, read_log
 from asas_torch.traffic.simulate import lafarge_log, simulate_samples
 
 CLASSES = ["sand", "bedrock", "gravel"]
@@ -92,6 +93,47 @@ class TestReadLog:
         path = write_drive_log(tmp_path / "w.csv", rows)
         back, _, _ = read_drive_log(path)
         assert (back[0].time, back[0].image, back[0].row, back[0].col, back[0].slip) == (0.5, "a", 1, 2, 0.1)
+
+
+    def test_drive_and_slip_logs_share_one_set_of_row_rules(self, tmp_path):
+        # The same readings as a slip log (asas traffic) and as a drive log
+        # (asas drive): the same rows are refused, for the same reason.
+        readings = ["1,5,0.1,2,1", "2,five,0.1,2,1", "3,5,1.5,2,1", "4,5,0.1,-1,1", "5,5,0.1,2,inf",
+                    "6,5,0.1,,", "7,,0.1,2,1"]
+        slip = _write(tmp_path, "time,pitch,slip,sinkage,roughness,terrain\n"
+                      + "".join(f"{r},sand\n" for r in readings), "slip.csv")
+        drive = _write(tmp_path, "time,pitch,slip,sinkage,roughness,x,y\n"
+                       + "".join(f"{r},0,0\n" for r in readings), "drive.csv")
+        log = read_log(slip)
+        rows, issues, rejected = read_drive_log(drive, warn=False)
+        slip_reasons = {int(e.split(":")[1]): e.split(":", 2)[2].strip() for e in log.errors}
+        drive_reasons = {r["line"]: r["reason"] for r in rejected}
+        assert slip_reasons == drive_reasons
+        assert sorted(drive_reasons) == [3, 4, 5, 6, 8]
+        assert drive_reasons[4].startswith("slip: 1.5 is outside -1..1")
+        assert drive_reasons[5].startswith("sinkage: -1.0 is negative")
+        assert [r.line for r in rows] == log.lines.tolist() == [2, 7]
+        assert [(r.pitch, r.slip, r.sinkage, r.roughness) for r in rows] == list(
+            zip(log.pitch, log.slip, log.sinkage, log.roughness))
+        assert len(issues) == 5 and all("drive.csv: line " in m for m in issues)
+
+    def test_a_row_that_is_not_utf8_is_a_bad_row(self, tmp_path):
+        path = tmp_path / "log.csv"
+        path.write_bytes(b"time,pitch,slip,x,y\n1,5,0.1,0,0\n2,5\xff,0.1,0,0\n3,5,0.2,0,0\n")
+        rows, _, rejected = read_drive_log(path, warn=False)
+        assert [r.line for r in rows] == [2, 4]
+        assert rejected[0]["line"] == 3 and "not UTF-8 text (byte 0xff)" in rejected[0]["reason"]
+
+    def test_one_error_type_names_the_file(self, tmp_path):
+        assert DriveLogError is LogError
+        with pytest.raises(LogError, match="is not a file"):
+            read_drive_log(tmp_path)
+        with pytest.raises(LogError, match=r"empty\.csv: empty log"):
+            read_drive_log(_write(tmp_path, "", "empty.csv"))
+        with pytest.raises(LogError, match="no place columns"):
+            read_drive_log(_write(tmp_path, "time,pitch,slip,image\n1,2,0.1,f0\n", "noplace.csv"))
+        with pytest.raises(FileNotFoundError, match="nothere"):
+            read_drive_log(tmp_path / "nothere.csv")
 
 
 class TestJoin:

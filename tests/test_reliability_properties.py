@@ -165,3 +165,37 @@ def test_drive_log_parser_raises_only_its_named_error(tmp_path_factory, header, 
         assert e.startswith(f"{path}:")
     assert set(log.terrain.tolist()) <= set(TERRAINS)
     assert np.isfinite(log.pitch).all() and ((log.slip >= -1) & (log.slip <= 1)).all()
+
+
+@SETTINGS
+@given(header=st.lists(st.sampled_from(["time", "pitch", "slip", "sinkage", "roughness", "image", "row", "col", "x",
+                                        "y", ""]), max_size=9),
+       rows=st.lists(st.lists(cell, max_size=10), max_size=8),
+       junk=st.binary(max_size=40))
+def test_drive_log_reader_raises_only_its_named_error(tmp_path_factory, header, rows, junk):
+    """The drive log of ``asas drive``: the same single error type, and every
+    row kept obeys the reading rules of the slip log."""
+    import csv
+    import io
+
+    from asas_torch.traffic.logs import read_drive_log
+
+    buf = io.StringIO()
+    w = csv.writer(buf)
+    w.writerow(header)
+    w.writerows(rows)
+    data = buf.getvalue().encode("utf-8", "surrogatepass") + junk
+    path = tmp_path_factory.mktemp("drive") / "drive.csv"
+    path.write_bytes(data)
+    try:
+        kept, issues, rejected = read_drive_log(path, warn=False)
+    except LogError as exc:
+        assert str(path) in str(exc)
+        return
+    assert len(kept) + len(rejected) <= data.count(b"\n") + data.count(b"\r") + 1
+    assert len(issues) >= len(rejected) and all(m.startswith(f"{path}: line ") for m in issues)
+    assert [r.time for r in kept] == sorted(r.time for r in kept)
+    for r in kept:
+        assert all(np.isfinite([r.time, r.pitch, r.slip, r.sinkage, r.roughness]))
+        assert -1 <= r.slip <= 1 and r.sinkage >= 0 and r.roughness >= 0
+        assert (r.image is not None and r.row is not None and r.col is not None) or (r.x is not None and r.y is not None)

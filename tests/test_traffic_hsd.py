@@ -101,3 +101,27 @@ def test_batched_ingest_runs_hsd_in_order():
     s = NORMAL[:20] + BURST[:3]
     m.add_many(["sand"] * len(s), [10.5] * len(s), s)
     assert m.hsd_state("sand")["active"] and m.hsd_state("sand")["m"] == 3
+
+
+def test_detector_is_the_models_state_machine():
+    # HighSlipDetector on its own queues behaves as the model's HSD: the
+    # same state, the burst out of the regular queue, restore by arrivals.
+    from asas_torch.traffic.hsd import HighSlipDetector
+    from asas_torch.traffic.queues import QueueTensor
+
+    q = QueueTensor(1, 20)
+    d = HighSlipDetector(1, 20, alpha=0.01, min_increase=0.1, slip_threshold=0.2)
+    m = TrafficabilityModel(["sand"], 20, high_slip_detection=True)
+    for s in NORMAL[:20] + BURST[:3]:
+        d.add(q, 0, 10, (float(s), 1.0, 0.5))
+        m.add("sand", 10.5, float(s), 1.0, 0.5)
+    assert d.states[0].as_dict() == m.hsd_state("sand") and d.states[0].active
+    assert q.window(0, 10)[0].tolist() == m.queue("sand", 10).tolist() == pytest.approx(NORMAL[:20])
+    assert d.queues.window(0, 10)[0].tolist() == pytest.approx(BURST[:3])
+    other = HighSlipDetector(1, 20, alpha=0.01, min_increase=0.1, slip_threshold=0.2)
+    other.restore(0, d.states[0])
+    assert other.states[0].as_dict() == d.states[0].as_dict()
+    assert other.queues.window(0, 10).tolist() == d.queues.window(0, 10).tolist()
+    assert d.accept(q, 0) == 3 and not d.states[0].active and d.states[0].detections == 1
+    assert q.window(0, 10)[0].tolist() == pytest.approx(NORMAL[3:20] + BURST[:3])
+    assert other.discard(q, 0) == 3 and other.queues.count.sum() == 0

@@ -39,7 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def _show_drive_warning(message, category, filename, lineno, file=None, line=None, _default=None):
-    from asas_torch.pipeline.drive import DriveLogWarning
+    from asas_torch.traffic.logs import DriveLogWarning
 
     if issubclass(category, DriveLogWarning):
         print(f"asas drive: warning: {message}", file=sys.stderr)

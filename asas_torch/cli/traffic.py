@@ -24,8 +24,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     q.add_argument("log", help="CSV drive log")
     q.add_argument("--model", required=True, help="model file (created if absent)")
     q.add_argument("--queue-size", type=int, help="N for a new model (default: config traffic.queue_size)")
-    q.add_argument("--lock-timeout", type=float, default=30.0, metavar="S",
-                   help="seconds to wait while another process writes the model (default 30; 0: fail at once)")
+    q.add_argument("--lock-timeout", type=float, metavar="S",
+                   help="seconds to wait while another process writes the model "
+                   "(default: traffic.persistence.LOCK_TIMEOUT, 30; 0: fail at once)")
     add_config_options(q)
     q.set_defaults(func=_ingest)
 
@@ -62,17 +63,16 @@ def _model_options(args) -> dict:
     from asas_torch.config import to_dict
 
     cfg = to_dict(resolve_config(args).traffic)
-    n = getattr(args, "queue_size", None)
-    if n is not None:
-        cfg["queue_size"] = n
+    if args.queue_size is not None:
+        cfg["queue_size"] = args.queue_size
     return cfg
 
 
 def _model_kwargs(args) -> dict:
-    from asas_torch.traffic.model import OPTION_DEFAULTS
+    from asas_torch.traffic.checks import OPTION_DEFAULTS
 
     cfg = _model_options(args)
-    opts = {k: cfg[k] for k in OPTION_DEFAULTS if k in cfg}
+    opts = {k: cfg[k] for k in OPTION_DEFAULTS}
     return dict(terrains=cfg["terrains"], queue_size=cfg["queue_size"],
                 high_slip_detection=cfg["high_slip_detection"], **opts)
 
@@ -162,12 +162,13 @@ def _predict(args) -> int:
 
 def _load_prior(args):
     from asas_torch.traffic import TrafficabilityModel
+    from asas_torch.traffic.checks import check_queue_size
     from asas_torch.traffic.logs import read_log
     from asas_torch.traffic.persistence import MAGIC
 
     model = None
     if args.queue_size is not None:
-        TrafficabilityModel._check_queue_size(args.queue_size, len(resolve_config(args).traffic.terrains))
+        check_queue_size(args.queue_size, len(resolve_config(args).traffic.terrains))
     if args.prior:
         prior = Path(args.prior)
         if not prior.is_file():
@@ -217,9 +218,9 @@ def _sled(args) -> int:
 
     if args.queue_size < 4:
         raise CLIError("--queue-size: must be at least 4")
-    from asas_torch.traffic.model import TrafficabilityModel
+    from asas_torch.traffic.checks import check_queue_size
 
-    TrafficabilityModel._check_queue_size(args.queue_size, 3)  # memory check before any work
+    check_queue_size(args.queue_size, 3)  # memory check before any work
     out = output_folder(args.out) if args.out else None
     result = run_sled_test(queue_size=args.queue_size, n_readings=args.readings, seed=args.seed)
     print(result.transcript)

@@ -8,36 +8,33 @@ is joined to the terrain predicted for that place and trains the
 trafficability model (:class:`DriveLearner`). :func:`replay_drive` runs a
 whole recorded drive: frames and log rows interleaved in time.
 
-Drive log CSV (header required; docs/pipeline.md):
-
-- ``time`` (seconds, any origin), ``pitch`` (degrees), ``slip`` (fraction):
-  required; ``sinkage``, ``roughness``: optional (0 when absent or empty);
-- the place: ``image``, ``row``, ``col`` (the cell's grid row / column in
-  that image, the image named by its file name or stem), or ``x``, ``y``
-  (metres in the frame of the positions given with the frames); a row may
-  have both (the cell is used first);
-- any other column is kept but not used.
-
-Rows out of time order are warned about (naming the line) and sorted by time
-(stable), so the model receives samples in the order they happened; nothing
-is dropped. Rows that cannot be used (a bad value, a place never seen, an
-unknown terrain there, a sample the model refuses) are warned about naming
-the line and returned in ``unjoined`` with their reason.
+The drive log (time, pitch, slip, sinkage, roughness and the place driven
+over) has one schema, one error type and one set of row rules with the slip
+logs of ``asas traffic``: :mod:`asas_torch.traffic.logs` (its names are
+re-exported here). Rows that cannot be used at the join (a place never seen,
+an unknown terrain there, a sample the model refuses) are warned about
+naming the line and returned in ``unjoined`` with their reason.
 """
 
 from __future__ import annotations
 
-import csv
-import warnings
 from dataclasses import dataclass, field
-from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
 from asas_torch.pipeline.risk import UNKNOWN
 from asas_torch.pipeline.step import StepResult
-from asas_torch.traffic.logs import csv_number
+from asas_torch.traffic.logs import (
+    DriveLogError,
+    DriveLogWarning,
+    DriveRow,
+    image_key,
+    read_drive_log,
+    sort_by_time,
+    warn_row,
+    write_drive_log,
+)
 
 __all__ = [
     "DriveLogError",
@@ -52,187 +49,8 @@ __all__ = [
     "Frame",
     "DriveResult",
     "replay_drive",
+    "sort_by_time",
 ]
-
-REQUIRED_COLUMNS = ("time", "pitch", "slip")
-NUMERIC_COLUMNS = ("time", "pitch", "slip", "sinkage", "roughness")
-
-
-class DriveLogError(ValueError):
-    """A drive log cannot be read at all (missing file or columns)."""
-
-
-class DriveLogWarning(UserWarning):
-    """A drive-log row is out of order or cannot be used; it names the row."""
-
-
-def image_key(name: str | Path | None) -> str | None:
-    """How images are named in logs: the file name without its suffix."""
-    if name is None:
-        return None
-    name = str(name).strip()
-    if not name:
-        return None
-    return Path(name).stem if Path(name).suffix else Path(name).name
-
-
-@dataclass
-class DriveRow:
-    """One drive-log row. ``line`` is its line number in the file (the
-    header is line 1), or its 1-based position when not from a file."""
-
-    line: int
-    time: float
-    pitch: float
-    slip: float
-    sinkage: float = 0.0
-    roughness: float = 0.0
-    image: str | None = None
-    row: int | None = None
-    col: int | None = None
-    x: float | None = None
-    y: float | None = None
-    source: str = ""
-
-    @property
-    def where(self) -> str:
-        return f"{self.source + ': ' if self.source else ''}line {self.line}"
-
-    def place(self) -> str:
-        if self.image is not None and self.row is not None and self.col is not None:
-            return f"cell ({self.image}, row {self.row}, col {self.col})"
-        if self.x is not None and self.y is not None:
-            return f"position ({self.x:g}, {self.y:g})"
-        return "no place"
-
-    def as_dict(self) -> dict[str, Any]:
-        return {k: getattr(self, k) for k in
-                ("line", "time", "pitch", "slip", "sinkage", "roughness", "image", "row", "col", "x", "y")}
-
-
-def _warn(issues: list, row_where: str, message: str) -> None:
-    text = f"{row_where}: {message}"
-    issues.append(text)
-    warnings.warn(DriveLogWarning(text), stacklevel=3)
-
-
-def _parse_row(raw: dict, line: int, source: str) -> DriveRow:
-    """Parse one CSV dict; raises ValueError naming the field."""
-
-    def num(key, default=None):
-        return csv_number(raw, key, default)
-
-    def opt_int(key):
-        text = (raw.get(key) or "").strip()
-        if not text:
-            return None
-        try:
-            value = float(text)
-        except ValueError:
-            raise ValueError(f"{key}: {text!r} is not a cell index") from None
-        if value != int(value) or value < 0:
-            raise ValueError(f"{key}: {text!r} is not a non-negative integer cell index")
-        return int(value)
-
-    def opt_float(key):
-        text = (raw.get(key) or "").strip()
-        return num(key) if text else None
-
-    row = DriveRow(
-        line=line, time=num("time"), pitch=num("pitch"), slip=num("slip"),
-        sinkage=num("sinkage", 0.0), roughness=num("roughness", 0.0),
-        image=image_key(raw.get("image")), row=opt_int("row"), col=opt_int("col"),
-        x=opt_float("x"), y=opt_float("y"), source=source,
-    )
-    has_cell = row.image is not None and row.row is not None and row.col is not None
-    has_pos = row.x is not None and row.y is not None
-    if not (has_cell or has_pos):
-        raise ValueError("no place: needs image, row, col or x, y")
-    return row
-
-
-def read_drive_log(path: str | Path, warn: bool = True) -> tuple[list[DriveRow], list[str], list[dict]]:
-    """Read a drive log CSV.
-
-    Args:
-        path: the CSV file.
-        warn: emit a :class:`DriveLogWarning` per problem (they are returned
-            in ``issues`` either way).
-
-    Returns:
-        ``(rows, issues, rejected)``: the usable rows sorted by time
-        (stable), one message per problem (naming the line), and the raw
-        dicts of rows that could not be parsed (with ``line`` and
-        ``reason``), so nothing is lost.
-
-    Raises:
-        FileNotFoundError: no such file.
-        DriveLogError: no header, or a required column is missing.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: drive log not found")
-    issues: list[str] = []
-    rejected: list[dict] = []
-    rows: list[DriveRow] = []
-    with path.open(newline="") as fh:
-        reader = csv.DictReader(fh)
-        if reader.fieldnames is None:
-            raise DriveLogError(f"{path}: empty drive log (no header line)")
-        fields = [f.strip() for f in reader.fieldnames]
-        reader.fieldnames = fields
-        missing = [c for c in REQUIRED_COLUMNS if c not in fields]
-        if missing:
-            raise DriveLogError(
-                f"{path}: missing column(s) {', '.join(missing)}; a drive log needs time, pitch, slip "
-                "and image,row,col or x,y (optional: sinkage, roughness)"
-            )
-        if not ({"image", "row", "col"} <= set(fields) or {"x", "y"} <= set(fields)):
-            raise DriveLogError(f"{path}: no place columns; expected image,row,col or x,y (got {', '.join(fields)})")
-        for raw in reader:
-            line = reader.line_num
-            try:
-                rows.append(_parse_row(raw, line, str(path)))
-            except ValueError as exc:
-                rejected.append({**raw, "line": line, "reason": str(exc)})
-                if warn:
-                    _warn(issues, f"{path}: line {line}", f"{exc}; row kept in the rejected rows")
-                else:
-                    issues.append(f"{path}: line {line}: {exc}")
-    sorted_rows = sort_by_time(rows, issues, warn)
-    return sorted_rows, issues, rejected
-
-
-def sort_by_time(rows: list[DriveRow], issues: list[str] | None = None, warn: bool = True) -> list[DriveRow]:
-    """Stable sort by time, warning (naming the line) about each row that
-    came earlier in time than the row before it."""
-    issues = issues if issues is not None else []
-    latest = None
-    for r in rows:
-        if latest is not None and r.time < latest.time:
-            msg = (f"time {r.time:g} is earlier than {latest.time:g} at line {latest.line} "
-                   "(log out of time order); the row is used in time order")
-            if warn:
-                _warn(issues, r.where, msg)
-            else:
-                issues.append(f"{r.where}: {msg}")
-        if latest is None or r.time >= latest.time:
-            latest = r
-    return sorted(rows, key=lambda r: r.time)
-
-
-def write_drive_log(path: str | Path, rows: Iterable[DriveRow | dict]) -> Path:
-    """Write rows (DriveRow or dicts with the log columns) as a drive log CSV."""
-    path = Path(path)
-    cols = ["time", "image", "row", "col", "x", "y", "pitch", "slip", "sinkage", "roughness"]
-    with path.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=cols, extrasaction="ignore")
-        w.writeheader()
-        for r in rows:
-            d = r.as_dict() if isinstance(r, DriveRow) else dict(r)
-            w.writerow({k: ("" if d.get(k) is None else d.get(k)) for k in cols})
-    return path
-
 
 # --------------------------------------------------------------------------
 # Places seen
@@ -344,7 +162,7 @@ class DriveLearner:
     """Joins drive-log rows to the terrain seen earlier and trains the model.
 
     Args:
-        model: the trafficability model (``add``, ``thresholds``); shared
+        model: the trafficability model (``terrains``, ``add``, ``thresholds``); shared
             with the :class:`~asas_torch.pipeline.step.RoverStep` so that
             the next image's risk reflects what was learned.
         tolerance: position-join distance (metres).
@@ -384,7 +202,7 @@ class DriveLearner:
 
     def _reject(self, row: DriveRow, reason: str) -> None:
         self.unjoined.append({**row.as_dict(), "reason": reason})
-        _warn(self.issues, row.where, reason + "; row kept in the unjoined rows")
+        warn_row(self.issues, row.where, reason + "; row kept in the unjoined rows")
 
     def feed(self, rows: Sequence[DriveRow]) -> int:
         """Join and (if ``learn``) train on ``rows`` in the given order.
@@ -393,7 +211,7 @@ class DriveLearner:
             the number of rows that trained the model.
         """
         used = 0
-        known = getattr(self.model, "terrains", None)
+        known = self.model.terrains
         for row in rows:
             place, reason = self.memory.lookup(row)
             if place is None:
@@ -402,7 +220,7 @@ class DriveLearner:
             if place.terrain == UNKNOWN:
                 self._reject(row, f"{row.place()}: the terrain there was not classified (unknown)")
                 continue
-            if known is not None and place.terrain not in known:
+            if place.terrain not in known:
                 self._reject(row, f"{row.place()}: terrain {place.terrain!r} is not in the trafficability model")
                 continue
             self.last_row, self.last_terrain = row, place.terrain
@@ -421,7 +239,7 @@ class DriveLearner:
         # The same columns as asas_torch.traffic.replay.replay's history (so the
         # traffic plots read it), plus the row's line and its terrain's pair.
         rec = {"time": row.time, "terrain": terrain, "pitch": row.pitch, "slip": row.slip, "line": row.line}
-        for name in getattr(self.model, "terrains", [terrain]):
+        for name in self.model.terrains:
             l2m, m2h = self.model.thresholds(name)
             rec[f"{name}_l2m"] = "" if l2m is None else l2m
             rec[f"{name}_m2h"] = "" if m2h is None else m2h
@@ -530,7 +348,7 @@ def replay_drive(
     if len(frame_index) != len(frames):
         raise ValueError("replay: two frames have the same name; names must be unique (they key the log)")
     for name in sorted(set(approvals or {}) - set(frame_index)):
-        _warn(learner.issues, f"approvals for {name}", "no frame of the drive has this name; not added")
+        warn_row(learner.issues, f"approvals for {name}", "no frame of the drive has this name; not added")
     steps: list[StepResult] = []
     pos = 0
     rows = list(rows)
@@ -543,7 +361,7 @@ def replay_drive(
             try:
                 learner.approve(result, [c[0] for c in cells], [c[1] for c in cells], [c[2] for c in cells])
             except ValueError as exc:  # a bad approval must not stop the drive
-                _warn(learner.issues, f"approvals for {frame.name}", f"{exc}; these cells were not added")
+                warn_row(learner.issues, f"approvals for {frame.name}", f"{exc}; these cells were not added")
         end = pos
         while end < len(rows):
             needed = frame_index.get(rows[end].image) if rows[end].image is not None else None

@@ -31,7 +31,8 @@ from typing import Any
 import numpy as np
 
 from asas_torch.config import Config, to_dict
-from asas_torch.pipeline.drive import DriveLearner, DriveResult, Frame, image_key, read_drive_log, replay_drive
+from asas_torch.pipeline.drive import DriveLearner, DriveResult, Frame, replay_drive
+from asas_torch.traffic.logs import image_key, read_drive_log
 
 __all__ = ["DriveFiles", "find_frames", "load_frames", "read_approvals", "default_model", "default_library",
            "write_csv", "run_drive"]
@@ -192,7 +193,7 @@ def run_drive(
 
     Args:
         images_dir: the camera frames (and their slope sidecars).
-        log_path: the drive log CSV (:func:`~asas_torch.pipeline.drive.read_drive_log`).
+        log_path: the drive log CSV (:func:`~asas_torch.traffic.logs.read_drive_log`).
         out_dir: output folder.
         config: :class:`~asas_torch.config.Config`.
         library: a ``TerrainLibrary`` (or a path to one, or a
@@ -249,8 +250,6 @@ def run_drive(
     import yaml
 
     (out / "config.yaml").write_text(yaml.safe_dump(to_dict(cfg), sort_keys=False))
-    if hasattr(model, "save"):
-        model.save(out / "traffic_model.txt")
-        if hasattr(model, "close"):
-            model.close()
+    model.save(out / "traffic_model.txt")
+    model.close()
     return DriveFiles(report=page, out_dir=out, result=result, seconds=time.perf_counter() - t0)

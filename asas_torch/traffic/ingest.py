@@ -2,7 +2,7 @@
 
 :func:`ingest_log` reads a log's bytes once, works out which of its rows the
 model already has, and adds the rest as one journaled batch that records the
-log's identity (:class:`~asas_torch.traffic.persistence.LogRecord`: SHA-256
+log's identity (:class:`~asas_torch.traffic.state.LogRecord`: SHA-256
 and length of the bytes read, their line count, the samples stored). A log
 whose first ``nbytes`` bytes hash to a recorded digest has had its rows up to
 that record's line taken: re-running the same ingest, after a crash (the
@@ -40,7 +40,7 @@ def _line_count(data: bytes) -> int:
 
 def log_record(data: bytes):
     """The identity of a log's bytes (samples 0 until stored)."""
-    from asas_torch.traffic.persistence import LogRecord
+    from asas_torch.traffic.state import LogRecord
 
     return LogRecord(hashlib.sha256(data).hexdigest(), len(data), _line_count(data), 0)
 

@@ -13,7 +13,7 @@ in the middle of a save, loses nothing that was accepted. A damaged file is
 refused with :class:`ModelFileError` naming it; it is never replaced by an
 empty model.
 
-A batch (:meth:`~asas_torch.traffic.model.TrafficabilityModel.add_many`) is
+A batch (``TrafficabilityModel.add_many``) is
 journaled as one unit: a ``begin`` line (with the identity of the log it
 came from, if any), its operations, and a ``commit`` line, written and
 fsynced together before the model changes. Loading applies only committed
@@ -23,21 +23,30 @@ bytes read, lines, samples), so ingesting the same log again never counts a
 sample twice. A writer holds ``<file>.lock`` (:mod:`filelock`) from open to
 close; a second writer waits ``lock_timeout`` seconds, then gets
 :class:`ModelLockedError`.
+
+This module reads and writes only a :class:`~asas_torch.traffic.state.ModelState`
+(the model's exported state) and holds a file's binding (:class:`ModelFile`:
+writer lock and journal); it never imports the model. The journal's lines
+are in :mod:`asas_torch.traffic.journal`.
 """
 
 from __future__ import annotations
 
+import ast
 import hashlib
 import os
-import zlib
-from dataclasses import dataclass
 from pathlib import Path
+from typing import Any, Callable
 
-import numpy as np
 import torch
 
 from asas_torch.atomic import atomic_write_bytes
+from asas_torch.traffic.checks import check_options, check_queue_size, check_terrains
+from asas_torch.traffic.errors import ModelFileError, ModelLockedError
+from asas_torch.traffic.hsd import HSDState
+from asas_torch.traffic.journal import Journal, JournalBatch, committed, parse_log_record, read_journal
 from asas_torch.traffic.queues import METRICS, N_BINS
+from asas_torch.traffic.state import LogRecord, ModelState
 
 __all__ = [
     "ModelFileError",
@@ -46,10 +55,13 @@ __all__ = [
     "MAGIC",
     "VERSION",
     "LOCK_TIMEOUT",
+    "state_to_text",
+    "state_from_text",
     "model_to_text",
-    "model_from_text",
-    "save_model",
-    "load_model",
+    "ModelFile",
+    "save_state",
+    "load_file",
+    "check_no_orphan_journal",
     "read_journal",
     "Journal",
     "lock_model",
@@ -61,43 +73,6 @@ VERSION = 2
 READABLE_VERSIONS = (1, 2)
 #: Seconds a second writer waits for a model file's lock.
 LOCK_TIMEOUT = 30.0
-
-
-class ModelFileError(ValueError):
-    """A model or journal file is damaged, truncated, missing, of another
-    version, or not a file."""
-
-
-class ModelLockedError(ModelFileError):
-    """Another process holds the model file's lock (is writing it)."""
-
-
-@dataclass(frozen=True)
-class LogRecord:
-    """A drive log (or part of one) taken into a model.
-
-    ``sha256`` and ``nbytes`` identify the bytes read (a log that has grown
-    since starts with the same bytes); ``lines`` is the number of lines they
-    hold (rows up to that line were taken); ``samples`` how many were stored.
-    """
-
-    sha256: str
-    nbytes: int
-    lines: int
-    samples: int
-
-    def fields(self) -> list[str]:
-        return [self.sha256, str(self.nbytes), str(self.lines), str(self.samples)]
-
-    @classmethod
-    def parse(cls, parts: list[str], where: str) -> "LogRecord":
-        try:
-            sha, nbytes, lines, samples = parts
-            if len(sha) != 64 or any(c not in "0123456789abcdef" for c in sha):
-                raise ValueError
-            return cls(sha, int(nbytes), int(lines), int(samples))
-        except ValueError:
-            raise ModelFileError(f"{where}: bad log record {' '.join(parts)!r}") from None
 
 
 def _journal_path(path: Path) -> Path:
@@ -133,40 +108,33 @@ def lock_model(path, timeout: float | None = None):
 
 
 # ---------------------------------------------------------------- text form
-def model_to_text(model, journal: bool = False) -> str:
-    """The file text of ``model`` (checksum line included); ``journal``: the
-    file is bound to a journal (loading then requires it)."""
+def state_to_text(state: ModelState, journal: bool = False) -> str:
+    """The file text of a model's ``state`` (checksum line included);
+    ``journal``: the file is bound to a journal (loading then requires it)."""
     lines = [
         f"{MAGIC} {VERSION}",
         "# ASAS-torch trafficability model: one line per queue, oldest sample first;",
         "# slip as a fraction, sinkage and roughness in mm; do not edit (checksummed).",
-        f"queue_size {model.queue_size}",
-        f"high_slip_detection {int(model.high_slip_detection)}",
+        f"queue_size {state.queue_size}",
+        f"high_slip_detection {int(state.high_slip_detection)}",
     ]
-    for key in sorted(model.options):
-        lines.append(f"option {key} {model.options[key]!r}")
-    lines.append("terrains " + " ".join(model.terrains))
-    lines.append(f"seq {model.seq_}")
+    for key in sorted(state.options):
+        lines.append(f"option {key} {state.options[key]!r}")
+    lines.append("terrains " + " ".join(state.terrains))
+    lines.append(f"seq {state.seq}")
     lines.append(f"journal {int(journal)}")
-    for rec in getattr(model, "ingested_", []):
+    for rec in state.ingested:
         lines.append("ingested " + " ".join(rec.fields()))
-    for reason in sorted(model.skipped_):
-        lines.append(f"skipped {reason.replace(' ', '_')} {model.skipped_[reason]}")
-    q = model._queues
-    # All active windows in one gather, oldest first: slot of age a sits at
-    # position n - 1 - a of its line.
-    values, ages, count = q.arrays()
-    order = np.argsort(-ages, axis=-1, kind="stable")  # oldest (largest age) first
-    ordered = np.take_along_axis(values, order[:, :, None, :], axis=-1).tolist()
-    skip = (q.capacity - count).tolist()
-    for t, name in enumerate(model.terrains):
+    for reason in sorted(state.skipped):
+        lines.append(f"skipped {reason.replace(' ', '_')} {state.skipped[reason]}")
+    windows, counts = state.windows.tolist(), state.counts.tolist()  # one conversion for all lines
+    for t, name in enumerate(state.terrains):
         for b in range(N_BINS):
-            k = skip[t][b]
+            n = counts[t][b]
             for m, metric in enumerate(METRICS):
-                vals = " ".join(map(repr, ordered[t][b][m][k:]))
+                vals = " ".join(map(repr, windows[t][b][m][:n]))
                 lines.append(f"q {name} {b} {metric} {vals}".rstrip())
-    for t, name in enumerate(model.terrains):
-        st = model._hsd[t]
+    for name, st in zip(state.terrains, state.hsd):
         if st.active or st.detections:
             lines.append(
                 f"hsd {name} {int(st.active)} {st.slope_bin if st.slope_bin is not None else -1} "
@@ -180,20 +148,20 @@ def model_to_text(model, journal: bool = False) -> str:
     return body + f"sha256 {digest}\n"
 
 
-def _literal(text: str, where: str):
-    import ast
+def model_to_text(model: Any, journal: bool = False) -> str:
+    """The file text of ``model`` (anything with ``export_state()``)."""
+    return state_to_text(model.export_state(), journal)
 
+
+def _literal(text: str, where: str):
     try:
         return ast.literal_eval(text)
     except (ValueError, SyntaxError):
         raise ModelFileError(f"{where}: cannot read value {text!r}") from None
 
 
-def model_from_text(text: str, source: str):
-    """Parse and verify a model file's text (``source`` names it in errors)."""
-    from asas_torch.traffic.hsd import HSDState
-    from asas_torch.traffic.model import TrafficabilityModel
-
+def _verified_body(text: str, source: str) -> str:
+    """The text before the checksum line, after the header and checksum checks."""
     if not text.startswith(MAGIC + " "):
         raise ModelFileError(f"{source}: not a trafficability model file (no '{MAGIC}' header)")
     first = text.split("\n", 1)[0]
@@ -212,6 +180,17 @@ def model_from_text(text: str, source: str):
     body, check = text[: cut + 1], text[cut + 1 :].split()
     if len(check) != 2 or hashlib.sha256(body.encode()).hexdigest() != check[1]:
         raise ModelFileError(f"{source}: checksum mismatch: the file is damaged; refusing to load it")
+    return body
+
+
+def state_from_text(text: str, source: str) -> tuple[ModelState, bool]:
+    """Parse and verify a model file's text (``source`` names it in errors).
+
+    Returns:
+        ``(state, journal)``: the model's state, and whether the file says it
+        is bound to a journal (which must then exist).
+    """
+    body = _verified_body(text, source)
     header: dict[str, str] = {}
     options: dict = {}
     skipped: dict[str, int] = {}
@@ -247,7 +226,7 @@ def model_from_text(text: str, source: str):
             p = rest.split(" ")
             hsd.setdefault(p[0], {"samples": []})["samples"].append((int(p[1]), float(p[2]), float(p[3]), float(p[4])))
         elif key == "ingested":
-            ingested.append(LogRecord.parse(rest.split(" "), where))
+            ingested.append(parse_log_record(rest.split(" "), where))
         elif key in ("queue_size", "high_slip_detection", "terrains", "seq", "journal"):
             header[key] = rest
         else:
@@ -256,27 +235,29 @@ def model_from_text(text: str, source: str):
         if need not in header:
             raise ModelFileError(f"{source}: missing '{need}' line")
     try:
-        model = TrafficabilityModel(
-            header["terrains"].split(),
-            int(header["queue_size"]),
-            bool(int(header["high_slip_detection"])),
-            **options,
-        )
+        terrains = check_terrains(header["terrains"].split())
+        options = check_options(options)  # defaults filled in for files that predate an option
+        n = check_queue_size(int(header["queue_size"]), len(terrains))
+        high_slip = bool(int(header["high_slip_detection"]))
+        seq, journal = int(header["seq"]), bool(int(header.get("journal", "0")))
     except (TypeError, ValueError) as exc:
         raise ModelFileError(f"{source}: {exc}") from None
+    windows = torch.zeros(len(terrains), N_BINS, len(METRICS), n, dtype=torch.float64)
+    counts = torch.zeros(len(terrains), N_BINS, dtype=torch.long)
     for (name, b), metrics in queues.items():
-        if name not in model.terrains or not 0 <= b < N_BINS or set(metrics) != set(METRICS):
+        if name not in terrains or not 0 <= b < N_BINS or set(metrics) != set(METRICS):
             raise ModelFileError(f"{source}: queue {name} {b} is incomplete or unknown")
         lengths = {len(v) for v in metrics.values()}
-        if len(lengths) != 1 or lengths.pop() > model.queue_size:
+        if len(lengths) != 1 or lengths.pop() > n:
             raise ModelFileError(f"{source}: queue {name} {b}: metric lines of different lengths or over N")
-        t = model.terrains.index(name)
-        model._queues.load_window(t, b, torch.tensor([metrics[m] for m in METRICS], dtype=torch.float64))
+        t, k = terrains.index(name), len(metrics["slip"])
+        windows[t, b, :, :k] = torch.tensor([metrics[m] for m in METRICS], dtype=torch.float64)
+        counts[t, b] = k
+    states = [HSDState() for _ in terrains]
     for name, info in hsd.items():
-        if name not in model.terrains:
+        if name not in terrains:
             raise ModelFileError(f"{source}: HSD state for unknown terrain {name!r}")
-        t = model.terrains.index(name)
-        st = HSDState(
+        states[terrains.index(name)] = HSDState(
             active=info.get("active", False),
             slope_bin=None if info.get("slope_bin", -1) < 0 else info["slope_bin"],
             m=info.get("m", 0),
@@ -284,232 +265,102 @@ def model_from_text(text: str, source: str):
             arrivals=list(info["samples"]),
             detections=info.get("detections", 0),
         )
-        model._hsd[t] = st
-        for b, s, k, r in st.arrivals:
-            model._push(model._hsd_queues, t, b, (s, k, r))
-    try:
-        model.seq_ = int(header["seq"])
-        model._file_journal = bool(int(header.get("journal", "0")))
-    except ValueError:
-        raise ModelFileError(f"{source}: bad 'seq' or 'journal' line") from None
-    model.ingested_ = ingested
-    model.skipped_.update(skipped)
-    model._recompute(range(len(model.terrains)))
-    return model
+    state = ModelState(terrains, n, high_slip, options, windows, counts, states, seq, skipped, ingested)
+    return state, journal
 
 
-# ---------------------------------------------------------------- journal
-def _crc(text: str) -> str:
-    return f"{zlib.crc32(text.encode()) & 0xFFFFFFFF:08x}"
+# ---------------------------------------------------------------- the bound file
+class ModelFile:
+    """A model file bound for writing: its path, its writer lock (held until
+    :meth:`close`) and, once saved, its open journal."""
 
+    def __init__(self, path: Path, lock, journal: Journal | None = None):
+        self.path, self.lock, self.journal = Path(path), lock, journal
 
-def _encode_op(seq: int, op: tuple) -> str:
-    kind, *args = op
-    text = " ".join([str(seq), kind] + [repr(a) if isinstance(a, float) else str(a) for a in args])
-    return f"{text} {_crc(text)}\n"
+    def append(self, ops: list[tuple], seq: int, **frame: Any) -> int:
+        """Journal ``ops`` after ``seq`` (see :meth:`Journal.append`); returns
+        the new sequence number."""
+        return self.journal.append(ops, seq, **frame)
 
-
-class Journal:
-    """Append-only journal of accepted operations (one line each; a batch
-    framed by ``begin`` and ``commit`` lines and written in one go)."""
-
-    def __init__(self, path: Path, fsync: bool):
-        self.path = Path(path)
-        self.fsync = fsync
-        if self.path.exists() and not self.path.is_file():
-            raise ModelFileError(f"{self.path}: the journal is not a file (a folder?); refusing to use it")
-        self._fh = open(self.path, "ab")
-
-    def append(self, ops: list[tuple], model, source: "LogRecord | None" = None, batch: bool = False,
-               skipped: dict | None = None) -> None:
-        """Write ``ops`` (fsynced with ``fsync``) and advance ``model.seq_``.
-
-        With ``batch`` (or a ``source``), the ops are framed as one unit:
-        ``begin <n> <source fields or ->``, the ops, ``commit <n>
-        [<reason>:<count> ...]`` (the samples the batch skipped by rule).
-        """
-        seq = model.seq_
-        if batch or source is not None:
-            src = source.fields() if source is not None else ["-"]
-            counts = [f"{k.replace(' ', '_')}:{v}" for k, v in sorted((skipped or {}).items()) if v]
-            ops = [("begin", len(ops), *src), *ops, ("commit", len(ops), *counts)]
-        data = "".join(_encode_op(seq + i + 1, op) for i, op in enumerate(ops)).encode()
-        self._fh.write(data)
-        self._fh.flush()
-        if self.fsync:
-            os.fsync(self._fh.fileno())
-        model.seq_ = seq + len(ops)
+    def close_journal(self) -> None:
+        if self.journal is not None:
+            self.journal.close()
+            self.journal = None
 
     def close(self) -> None:
-        self._fh.close()
+        """Close the journal and release the lock."""
+        self.close_journal()
+        if self.lock is not None:
+            self.lock.release()
+            self.lock = None
 
 
-def _parse_line(line: str) -> tuple[int, str, list[str]] | None:
-    text, _, crc = line.rpartition(" ")
-    if not text or _crc(text) != crc:
-        return None
-    seq, kind, *args = text.split(" ")
-    try:
-        return int(seq), kind, args
-    except ValueError:
-        return None
+def save_state(state: ModelState, path, binding: ModelFile | None, bind: bool = True,
+               lock_timeout: float | None = None) -> ModelFile | None:
+    """Write ``state`` atomically to ``path``; with ``bind``, (re)start its
+    journal there, taking the writer lock unless ``binding`` holds it.
 
+    Returns:
+        the binding to journal later operations to: a new one when ``bind``
+        moved it (the old one is closed), else ``binding`` unchanged
+        (``bind=False`` writes a snapshot only).
 
-def read_journal(path: Path) -> tuple[list[tuple[int, str, list[str]]], int]:
-    """Entries of a journal and the byte length of its complete lines.
-
-    A last line without its newline (a write cut off by a crash) is ignored;
-    a complete line with a bad CRC, a last fragment that is a whole valid line
-    plus one byte (a damaged newline), or a path that is not a file is an
-    error. Sequence numbers must rise by one from line to line (two writers
-    at once, or a journal of another model, break that): an error too.
+    Raises:
+        ModelLockedError: after ``lock_timeout`` seconds of another writer.
     """
-    if not path.exists():
-        return [], 0
-    if not path.is_file():
-        raise ModelFileError(f"{path}: the journal is not a file (a folder?); refusing to load")
-    raw = path.read_bytes()
-    good = raw.rfind(b"\n") + 1
-    tail = raw[good:]
-    if len(tail) > 1 and _parse_line(tail[:-1].decode(errors="replace")) is not None:
-        raise ModelFileError(f"{path}: the journal's last line is damaged (its newline is gone); refusing to load")
-    entries = []
-    prev = None
-    for lineno, line in enumerate(raw[:good].decode(errors="replace").split("\n")[:-1], start=1):
-        parsed = _parse_line(line)
-        if parsed is None:
-            raise ModelFileError(f"{path}:{lineno}: journal line is damaged (CRC mismatch); refusing to load")
-        if prev is not None and parsed[0] != prev + 1:
-            what = "repeats an earlier one" if parsed[0] <= prev else "skips numbers"
-            raise ModelFileError(
-                f"{path}:{lineno}: journal sequence number {parsed[0]} after {prev} {what} "
-                "(two writers at once, or a journal of another model?); refusing to load"
-            )
-        prev = parsed[0]
-        entries.append(parsed)
-    return entries, good
-
-
-def _apply(model, kind: str, args: list[str], source: Path) -> None:
-    if kind == "add":
-        model.add(args[0], float(args[1]), float(args[2]), float(args[3]), float(args[4]))
-    elif kind == "accept_hsd":
-        model.accept_hsd(args[0])
-    elif kind == "discard_hsd":
-        model.discard_hsd(args[0])
-    elif kind == "add_terrain":
-        model.add_terrain(args[0])
-    elif kind == "set_queue_size":
-        model.set_queue_size(int(args[0]))
-    else:
-        raise ModelFileError(f"{source}: unknown journal operation {kind!r}")
-
-
-def _replay(model, entries, source: Path) -> int:
-    """Apply the committed entries newer than the model's ``seq``; returns
-    the number of entries (from the start) that are committed, so a caller
-    can cut an uncommitted tail."""
-    from asas_torch.traffic.model import TrafficInputError
-
-    committed = 0
-    batch: list | None = None  # (begin args, [(kind, args)])
-    for i, (seq, kind, args) in enumerate(entries):
-        if seq <= model.seq_:
-            committed = i + 1
-            continue  # already in the model file (saved after it was journaled)
-        expect = model.seq_ + 1 + (0 if batch is None else 1 + len(batch[1]))
-        if seq != expect:
-            raise ModelFileError(f"{source}: journal entry {seq} does not follow the model's {expect - 1}")
-        if kind == "begin":
-            if batch is not None:
-                raise ModelFileError(f"{source}: journal entry {seq}: a batch begins inside another batch")
-            batch = (args, [])
-            continue
-        if kind == "commit":
-            if batch is None:
-                raise ModelFileError(f"{source}: journal entry {seq}: commit without a batch")
-            begin, ops = batch
-            if int(begin[0]) != len(ops) or int(args[0]) != len(ops):
-                raise ModelFileError(f"{source}: journal entry {seq}: batch of {begin[0]} operations holds {len(ops)}")
-            try:
-                if ops and all(k == "add" for k, _ in ops):  # one vectorised add, as it was accepted
-                    cols = list(zip(*(a for _, a in ops)))
-                    model.add_many(list(cols[0]), *(np.array(c, dtype=np.float64) for c in cols[1:5]))
-                else:
-                    for k, a in ops:
-                        _apply(model, k, a, source)
-            except (TrafficInputError, ValueError, IndexError) as exc:
-                raise ModelFileError(f"{source}: journal batch ending at entry {seq} cannot be applied ({exc})") from None
-            for item in args[1:]:
-                reason, _, count = item.rpartition(":")
-                try:
-                    model.skipped_[reason.replace("_", " ")] += int(count)
-                except ValueError:
-                    raise ModelFileError(f"{source}: journal entry {seq}: bad skip count {item!r}") from None
-            if len(begin) == 5:
-                model.ingested_.append(LogRecord.parse(begin[1:], f"{source} entry {seq - len(ops) - 1}"))
-            model.seq_ = seq
-            batch = None
-            committed = i + 1
-            continue
-        if batch is not None:
-            batch[1].append((kind, args))
-            continue
-        try:
-            _apply(model, kind, args, source)
-        except (TrafficInputError, ValueError, IndexError) as exc:
-            raise ModelFileError(f"{source}: journal entry {seq} cannot be applied ({exc})") from None
-        model.seq_ = seq
-        committed = i + 1
-    return committed
-
-
-# ---------------------------------------------------------------- save/load
-def save_model(model, path, bind: bool = True, lock_timeout: float | None = None) -> Path:
-    """Write ``model`` atomically to ``path`` and (``bind``) journal every
-    later update next to it; ``bind=False`` writes a snapshot only.
-
-    Binding takes the file's writer lock (held until ``model.close()``);
-    :class:`ModelLockedError` after ``lock_timeout`` seconds."""
     path = Path(path)
     if path.is_dir():
         raise IsADirectoryError(f"{path}: is a folder; name the model file to write (e.g. {path / 'model.txt'})")
     jpath = _journal_path(path)
-    bound_here = model._journal is not None and model._journal.path == jpath
+    bound_here = binding is not None and binding.journal is not None and binding.journal.path == jpath
     if bind and not bound_here:
         path.parent.mkdir(parents=True, exist_ok=True)
-        held = model._lock
-        if held is None or Path(held.lock_file) != _lock_path(path):
+        if binding is None or binding.lock is None or Path(binding.lock.lock_file) != _lock_path(path):
             lock = lock_model(path, lock_timeout)
-            model.close()  # the old binding and its lock
-            model._lock = lock
-        elif model._journal is not None:
-            model._journal.close()
-            model._journal = None
+            if binding is not None:
+                binding.close()  # the old binding and its lock
+            binding = ModelFile(path, lock)
+        else:
+            binding.close_journal()
+            binding.path = path
     if bind and jpath.exists() and not jpath.is_file():
         raise ModelFileError(f"{jpath}: the journal is not a file (a folder?); refusing to use it")
     path.parent.mkdir(parents=True, exist_ok=True)
-    data = model_to_text(model, journal=bind or bound_here).encode()
-    atomic_write_bytes(path, data)
+    atomic_write_bytes(path, state_to_text(state, journal=bind or bound_here).encode())
     if not bind:
-        return path
-    # The file now holds every operation up to seq_; the journal restarts.
+        return binding
+    # The file now holds every operation up to seq; the journal restarts.
     # A crash before this truncation is harmless: the entries' seq numbers
     # are not above the file's, so loading skips them.
-    if model._journal is not None:
-        model._journal.close()
-        model._journal = None
+    binding.close_journal()
     with open(jpath, "wb") as fh:
         fh.flush()
         os.fsync(fh.fileno())
-    model._journal = Journal(jpath, bool(model.options.get("journal_fsync", True)))
-    return path
+    binding.journal = Journal(jpath, bool(state.options["journal_fsync"]))
+    return binding
 
 
-def load_model(path, bind: bool = True, lock_timeout: float | None = None, lock=None):
-    """Load ``path``, replay its journal, and (``bind``) keep journaling there
-    (holding the file's writer lock, or the given held ``lock``, until
-    ``model.close()``)."""
+def check_no_orphan_journal(path) -> None:
+    """Refuse to start an empty model at ``path`` over a journal with entries."""
+    p = Path(path)
+    journal = _journal_path(p)
+    if journal.exists() and (not journal.is_file() or journal.stat().st_size > 0):
+        raise ModelFileError(
+            f"{p}: model file is missing but its journal {journal.name} has entries; "
+            "refusing to start an empty model over them (restore the file, or remove the journal)"
+        )
+
+
+def load_file(path, build: Callable[[ModelState, list[JournalBatch], Path], Any], bind: bool = True,
+              lock_timeout: float | None = None, lock=None) -> tuple[Any, ModelFile | None]:
+    """Read model file ``path`` and its journal's committed operations, and
+    have ``build(state, batches, journal_path)`` make the model of them;
+    with ``bind`` keep journaling there (holding the file's writer lock, or
+    the given held ``lock``, in the returned :class:`ModelFile`).
+
+    Returns:
+        ``(model, binding)`` (binding None without ``bind``).
+    """
     path = Path(path)
     if path.exists() and not path.is_file():
         raise ModelFileError(f"{path}: is not a file (a folder?); a trafficability model file was expected")
@@ -524,30 +375,36 @@ def load_model(path, bind: bool = True, lock_timeout: float | None = None, lock=
             text = path.read_bytes().decode()
         except UnicodeDecodeError:
             raise ModelFileError(f"{path}: not a text file (damaged?); refusing to load it") from None
-        model = model_from_text(text, str(path))
+        state, bound = state_from_text(text, str(path))
         jpath = _journal_path(path)
-        if model._file_journal and not jpath.exists():
+        if bound and not jpath.exists():
             raise ModelFileError(
                 f"{path}: its journal {jpath.name} is missing; operations accepted since the last save would be "
                 f"lost. Restore the journal, or, to accept the loss, create an empty one (touch {jpath})"
             )
         entries, good = read_journal(jpath)
-        committed = _replay(model, entries, jpath)
+        batches, n_committed = committed(entries, state.seq, jpath)
+        try:
+            model = build(state, batches, jpath)
+        except ModelFileError:
+            raise
+        except (TypeError, ValueError) as exc:  # a state no model can have: the file is damaged
+            raise ModelFileError(f"{path}: {exc}") from None
+        binding = None
         if bind:
-            if committed < len(entries):  # an uncommitted batch at the end: never reported, dropped
+            if n_committed < len(entries):  # an uncommitted batch at the end: never reported, dropped
                 raw = jpath.read_bytes()
                 good = 0
-                for _ in range(committed):
+                for _ in range(n_committed):
                     good = raw.index(b"\n", good) + 1
             if jpath.exists() and jpath.stat().st_size != good:
                 with open(jpath, "r+b") as fh:  # drop a cut-off tail before appending
                     fh.truncate(good)
                     fh.flush()
                     os.fsync(fh.fileno())
-            model._journal = Journal(jpath, bool(model.options.get("journal_fsync", True)))
-            model._lock = lock
+            binding = ModelFile(path, lock, Journal(jpath, bool(state.options["journal_fsync"])))
             lock = None
     finally:
         if lock is not None:
             lock.release()
-    return model
+    return model, binding

@@ -129,6 +129,20 @@ class QueueTensor:
         self.head = (self.head + per_queue) % self.capacity
         self.count = (self.count + per_queue).clamp(max=self.capacity)
 
+    def push_one(self, terrain: int, slope_bin: int, sample: tuple[float, float, float]) -> None:
+        """Append one sample ``(slip, sinkage, roughness)`` to one queue (the
+        per-sample path of high-slip detection: numpy views, no torch
+        dispatch per call)."""
+        head, count = self.head.numpy(), self.count.numpy()
+        h = int(head[terrain, slope_bin])
+        self.values.numpy()[terrain, slope_bin, :, h] = sample
+        head[terrain, slope_bin] = (h + 1) % self.capacity
+        count[terrain, slope_bin] = min(int(count[terrain, slope_bin]) + 1, self.capacity)
+
+    def slip_window(self, terrain: int, slope_bin: int, size: int | None = None) -> np.ndarray:
+        """The slips of :meth:`window`, oldest first, as a numpy view."""
+        return self.window(terrain, slope_bin, size)[0].numpy()
+
     def pop_newest(self, terrain: int, slope_bin: int, m: int) -> torch.Tensor:
         """Take the newest ``m`` samples out of one queue; returns them oldest
         first, ``[metric, m]``. The spare slots behind the window come back."""
@@ -159,6 +173,28 @@ class QueueTensor:
         new.head = keep % new.capacity
         self.queue_size, self.capacity = new.queue_size, new.capacity
         self.values, self.head, self.count = new.values, new.head, new.count
+
+    def export_windows(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The active queues as ``(values, counts)``: ``values[terrain, bin,
+        metric, j]`` the ``j``-th oldest sample of the window (``j <
+        counts[terrain, bin]``, zeros after it), ``(T, 46, 3, N)`` float64, and
+        ``counts`` ``(T, 46)`` int64 (a copy; :meth:`load_windows` inverts it)."""
+        values, ages, count = self.arrays()
+        # Slot of the j-th oldest of the newest `count` samples: age count - 1 - j.
+        want = count[..., None] - 1 - np.arange(self.queue_size)
+        slot = (self.head.numpy()[..., None] - 1 - want) % self.capacity
+        out = np.take_along_axis(values, slot[:, :, None, :], axis=-1)
+        out[np.broadcast_to((want < 0)[:, :, None, :], out.shape)] = 0.0
+        return torch.from_numpy(np.ascontiguousarray(out)), torch.from_numpy(count.astype(np.int64))
+
+    def load_windows(self, values: torch.Tensor, counts: torch.Tensor) -> None:
+        """Set every queue from :meth:`export_windows`'s ``(values, counts)``
+        (``counts`` at most N; the spare slots start empty)."""
+        n = values.shape[-1]
+        self.values.zero_()
+        self.values[..., : min(n, self.capacity)] = values[..., : self.capacity].to(self.values.dtype)
+        self.count = counts.to(torch.long).clone()
+        self.head = self.count % self.capacity
 
     def load_window(self, terrain: int, slope_bin: int, samples: torch.Tensor) -> None:
         """Set one queue to ``samples`` (``[metric, n]``, oldest first)."""
