@@ -131,13 +131,28 @@ class TestHOGKernel:
         from asas_torch.descriptors.hog import _orientation_hist_torch
 
         x = torch.from_numpy(textured_cells(40, seed=11, size=33))
-        for n in (8, 5):
+        for n in (8, 5, 1, 2, 3, 12, 16):  # 12 and 16: two passes of four edges
             a, b = orientation_sums(x, n), _orientation_hist_torch(x, n)
             assert a.dtype == torch.float64 and a.shape == (40, n)
             assert torch.allclose(a, b, rtol=1e-9, atol=1e-9)
             a32, b32 = orientation_sums(x.float(), n), _orientation_hist_torch(x.float(), n)
             assert a32.dtype == torch.float32
             assert rel_err(a32.numpy(), b32.numpy()) < 1e-5
+
+    def test_gradients_are_replicated_central_differences(self):
+        # The torch path's gradients (kornia's spatial_gradient, "diff",
+        # unnormalised) against the definition written out in numpy.
+        from kornia.filters import spatial_gradient
+
+        from asas_torch.descriptors.hog import _gradients
+
+        x = torch.from_numpy(textured_cells(3, seed=12, size=20))
+        dx, dy = _gradients(x)
+        p = np.pad(x.numpy(), ((0, 0), (1, 1), (1, 1)), mode="edge")
+        np.testing.assert_array_equal(dx.numpy(), p[:, 1:-1, 2:] - p[:, 1:-1, :-2])
+        np.testing.assert_array_equal(dy.numpy(), p[:, 2:, 1:-1] - p[:, :-2, 1:-1])
+        half = spatial_gradient(x[:, None], mode="diff")[:, 0]  # kornia's default: normalised, half of it
+        torch.testing.assert_close(2 * half[:, 0], dx, rtol=0, atol=1e-15)
 
     def test_several_scales_in_one_call(self):
         from asas_torch.kernels import hog_histograms
@@ -151,6 +166,77 @@ class TestHOGKernel:
             hog_histograms([torch.rand(4, 5, 5), torch.rand(3, 5, 5)], 8, [1.0, 1.0])
         with pytest.raises(ValueError, match="at least 2x2"):
             hog_histograms([torch.rand(4, 1, 5)], 8, [1.0])
+
+    @pytest.mark.parametrize("ri", ["none", "local", "global"])
+    @pytest.mark.parametrize("constant_scale", [-1, 0, 2])
+    def test_finish_equals_torch_ops(self, ri, constant_scale):
+        from asas_torch.kernels import hog_finish
+
+        g = torch.Generator().manual_seed(3)
+        for dtype in (torch.float32, torch.float64):
+            h = torch.rand(50, 4, 8, generator=g, dtype=dtype)
+            h[5, 2] = 0.0  # an all-zero scale: the cell is constant iff it is the marking one
+            h[7, 0] = 0.0
+            h[9, 1] = h[9, 1, 3]  # ties: the first maximum wins
+            want = h.clone()
+            if constant_scale >= 0:
+                want[want[:, constant_scale].sum(1) == 0] = 0.0
+            want = rotate_invariant(want, ri).flatten(1)
+            got = hog_finish(h, constant_scale, ri)
+            assert got.dtype == dtype and torch.equal(got, want)
+            assert (got[5].abs().sum() == 0) == (constant_scale == 2)
+        with pytest.raises(ValueError, match="ri='both'"):
+            hog_finish(h, -1, "both")
+
+    @pytest.mark.parametrize("size, scales", [(50, (1, 2, 4, 6)), (33, (2, 4)), (20, (0.5, 1, 1.5, 2))])
+    def test_banded_rows_equal_the_row_products(self, size, scales):
+        # The row pass done in the kernel (banded) against the dense row
+        # products, then the same binning: equal to rounding.
+        from asas_torch.descriptors.hog import _resize_plan
+        from asas_torch.kernels import banded_rows_apply, hog_histograms, hog_histograms_banded
+
+        plan = _resize_plan(size, size, tuple(float(v) for v in scales), "1/sigma")
+        for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 2e-6)):
+            x = torch.from_numpy(textured_cells(40, size=size, seed=13)).to(dtype)
+            rows = [torch.from_numpy(r).to(dtype) for r in plan.rows.values()]
+            t = torch.matmul(x, torch.from_numpy(plan.cols).to(dtype))
+            assert banded_rows_apply(rows)
+            smalls, k, start = [], 0, 0
+            for same in plan.identity:
+                smalls.append(x if same else torch.matmul(rows[k], t[:, :, start : start + plan.widths[k]]))
+                if not same:
+                    start, k = start + plan.widths[k], k + 1
+            f = [1.0 / (s.shape[1] * s.shape[2]) for s in smalls]
+            got = hog_histograms_banded(x, t, rows, plan.widths, plan.identity, 8, f)
+            want = hog_histograms(smalls, 8, f)
+            assert got.dtype == dtype and got.shape == (40, len(scales), 8)
+            assert rel_err(got.numpy(), want.numpy()) < tol
+        threads = torch.get_num_threads()
+        try:  # the serial kernel (one thread) gives the parallel one's numbers
+            torch.set_num_threads(1)
+            one = hog_histograms_banded(x, t, rows, plan.widths, plan.identity, 8, f)
+        finally:
+            torch.set_num_threads(threads)
+        assert torch.equal(one, got)
+
+    def test_banded_rows_need_four_rows(self):
+        from asas_torch.kernels import banded_rows_apply, hog_histograms_banded
+
+        assert not banded_rows_apply([torch.rand(6, 3)])
+        with pytest.raises(ValueError, match="longer than the cells"):
+            hog_histograms_banded(torch.rand(2, 3, 3), torch.rand(2, 3, 6), [torch.rand(6, 3)], [6], (True, False),
+                                  8, [1.0, 1.0])
+        # Such cells take the row products instead, with the torch ops' numbers.
+        import importlib
+
+        hog_module = importlib.import_module("asas_torch.descriptors.hog")
+        x = torch.from_numpy(textured_cells(3, size=3, seed=14))[:, None]
+        fused = hog(x, scales=(1, 0.5), ri="none")
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(hog_module, "fused_cpu", lambda t: False)
+            torch_ops = hog(x, scales=(1, 0.5), ri="none")
+        assert fused.shape == (3, 16) and fused.abs().sum() > 0
+        torch.testing.assert_close(fused, torch_ops, rtol=1e-9, atol=1e-12)
 
     def test_serial_equals_parallel(self):
         x = torch.rand(64, 20, 17)

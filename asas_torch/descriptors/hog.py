@@ -9,13 +9,15 @@ from __future__ import annotations
 
 import math
 from functools import lru_cache
+from typing import NamedTuple
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
-from ._base import Descriptor
 from asas_torch.kernels import fused_cpu
 
+from ._base import Descriptor
 from ._checks import check_cells, check_option, check_scales
 from .filters import resize_matrix
 from .rotation import RI_MODES, rotate_invariant
@@ -46,26 +48,36 @@ def hog_min_size(scales, resize: str = "1/sigma") -> int:
 _SUB_BATCH = 512
 
 
+class _ResizePlan(NamedTuple):
+    """The resize of one cell size: float64 CPU matrices and their layout."""
+
+    rows: dict  # scale index -> (m_h, h) row matrix, resized scales only
+    cols: np.ndarray  # (w, sum of widths): the column matrices of the resized scales, stacked
+    widths: tuple  # m_w of each resized scale, in order
+    identity: tuple  # per scale: the cell's own size (no resize)
+
+
 @lru_cache(maxsize=64)
-def _resize_ops(h: int, w: int, scales: tuple, resize: str):
-    # Row matrices per scale and the column matrices of all resized scales
-    # stacked, so their column pass is one GEMM over the batch. A scale whose
-    # size is the cell's own (sigma 1 at 1/sigma) is the identity and skipped.
+def _resize_plan(h: int, w: int, scales: tuple, resize: str) -> _ResizePlan:
+    # A scale whose size is the cell's own (sigma 1 at 1/sigma) is the
+    # identity and skipped; the column matrices of all resized scales are
+    # stacked so their column pass is one GEMM over the batch.
     hs, ws = hog_scale_sizes(h, scales, resize), hog_scale_sizes(w, scales, resize)
     identity = tuple(mh == h and mw == w for mh, mw in zip(hs, ws))
-    rows = [torch.from_numpy(resize_matrix(h, m)) for m, same in zip(hs, identity) if not same]
-    cols = [torch.from_numpy(resize_matrix(w, m)) for m, same in zip(ws, identity) if not same]
-    cols_all = torch.cat(cols, 0).T.contiguous() if cols else torch.zeros(w, 0, dtype=torch.float64)
-    # float32: zero columns up to a multiple of 8 (the AVX width) make the
-    # skinny column GEMM about 15% faster; the extra columns are never read
-    # and the results matched the unpadded ones bit for bit. float64 stays
-    # unpadded: there the GEMM's summation order changed the last bit.
-    cols32 = F.pad(cols_all.float(), (0, -cols_all.shape[1] % 8))
-    return [r.float() for r in rows], cols32, [c.shape[0] for c in cols], rows, cols_all, identity
+    rows = {s: resize_matrix(h, hs[s]) for s, same in enumerate(identity) if not same}
+    cols = [resize_matrix(w, ws[s]) for s, same in enumerate(identity) if not same]
+    cols_all = np.ascontiguousarray(np.concatenate(cols, 0).T) if cols else np.zeros((w, 0))
+    return _ResizePlan(rows, cols_all, tuple(c.shape[0] for c in cols), identity)
+
+
+def _on(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    return t.to(device=x.device, dtype=x.dtype)
 
 
 def _hog_block(x, rows, cols_all, widths, identity, n_orientations, magnitude):
-    """``(b, h, w)`` cells -> ``(b, S, n_orientations)`` histograms."""
+    """``(b, h, w)`` cells -> ``(b, S, n_orientations)`` histograms; ``rows``
+    (``(m_h, h)`` per resized scale) and ``cols_all`` (``(w, sum m_w)``, the
+    column matrices stacked) on ``x``'s device in its dtype."""
     # A constant cell must give exactly zero, but the resize of a constant is
     # constant only up to rounding (its rows sum to 1 up to rounding), which
     # l1/l2 would blow up into a histogram of noise. With the cell's own size
@@ -76,7 +88,18 @@ def _hog_block(x, rows, cols_all, widths, identity, n_orientations, magnitude):
     # resize keeps it), which costs a pass over the block.
     if not any(identity):
         x = x - x[:, :1, :1]
-    t = torch.matmul(x, cols_all) if widths else None  # (b, h, sum of widths)
+    t = torch.matmul(x, cols_all) if widths else x[:, :, :0]  # (b, h, sum of widths)
+    sizes = iter([r.shape[0] * m for r, m in zip(rows, widths)])
+    factors = [1.0 / (x.shape[1] * x.shape[2] if same else next(sizes)) if magnitude == "mean" else 1.0
+               for same in identity]
+    if fused_cpu(x):
+        from asas_torch.kernels import banded_rows_apply, hog_histograms, hog_histograms_banded
+
+        if banded_rows_apply(rows):
+            # The row passes in the kernel, per cell and banded, while the
+            # cell is in cache (1.6-1.8 against 2.3-2.4 us per cell for the
+            # three batched GEMMs, and the small images never go to memory).
+            return hog_histograms_banded(x, t, rows, widths, identity, n_orientations, factors)
     smalls = []
     k = start = 0
     for same in identity:
@@ -86,38 +109,54 @@ def _hog_block(x, rows, cols_all, widths, identity, n_orientations, magnitude):
             smalls.append(torch.matmul(rows[k], t[:, :, start : start + widths[k]]))  # (b, m_h, m_w)
             start += widths[k]
             k += 1
-    factors = [1.0 / (s.shape[1] * s.shape[2]) if magnitude == "mean" else 1.0 for s in smalls]
     if fused_cpu(x):
-        from asas_torch.kernels import hog_histograms
+        return hog_histograms(smalls, n_orientations, factors)  # every scale in one call
+    return torch.stack([_orientation_hist_torch(s, n_orientations) * f for s, f in zip(smalls, factors)], 1)
 
-        out = hog_histograms(smalls, n_orientations, factors)  # every scale in one call
-    else:
-        out = torch.stack([_orientation_hist_torch(s, n_orientations) * f for s, f in zip(smalls, factors)], 1)
-    if any(identity):
-        constant = out[:, identity.index(True)].sum(1) == 0
+
+def _hog_descriptors(cells, rows, cols, plan, n_orientations, magnitude, ri):
+    """``(B, 1, h, w)`` checked cells -> ``(B, S * K)`` rotated bins, with the
+    resize matrices ``rows`` (one per resized scale) and ``cols`` (stacked),
+    any device and dtype: they are moved to the cells' device and dtype."""
+    dtype = torch.float64 if cells.dtype == torch.float64 else torch.float32
+    x = cells[:, 0].to(dtype)
+    rows = [_on(r, x) for r in rows]
+    cols = _on(cols, x)
+    if dtype == torch.float32:
+        # Zero columns up to a multiple of 8 (the AVX width) make the skinny
+        # column GEMM about 15% faster; the extra columns are never read and
+        # the results matched the unpadded ones bit for bit. float64 stays
+        # unpadded: there the GEMM's summation order changed the last bit.
+        cols = F.pad(cols, (0, -cols.shape[1] % 8))
+    # On the CPU, sub-batches keep the intermediates in cache.
+    step = _SUB_BATCH if x.device.type == "cpu" else x.shape[0]
+    hist = torch.cat([_hog_block(x[i : i + step], rows, cols, plan.widths, plan.identity, n_orientations, magnitude)
+                      for i in range(0, x.shape[0], step)])
+    # Constant cells (see _hog_block) are zeroed, then the bins rolled.
+    constant_scale = plan.identity.index(True) if any(plan.identity) else -1
+    if fused_cpu(hist):
+        from asas_torch.kernels import hog_finish
+
+        return hog_finish(hist, constant_scale, ri)  # both in one pass (0.5 us per cell in torch ops)
+    if constant_scale >= 0:
+        constant = hist[:, constant_scale].sum(1) == 0
         if bool(constant.any()):
-            out[constant] = 0.0
-    return out
+            hist = hist.masked_fill(constant[:, None, None], 0.0)
+    return rotate_invariant(hist, ri).flatten(1)
 
 
 def _gradients(img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``[-1 0 1]`` and its transpose, correlated, with replicated borders.
 
-    Replicating the border gives every pixel a gradient (one-sided at the
-    edge) and adds no artificial edge, unlike zero padding.
+    ``kornia.filters.spatial_gradient`` in ``"diff"`` mode, unnormalised (its
+    normalised form is half of this); kornia always replicates the border,
+    which gives every pixel a gradient (one-sided at the edge) and adds no
+    artificial edge, unlike zero padding. Any device, differentiable.
     """
-    if torch.is_grad_enabled() and img.requires_grad:  # out= is not differentiable
-        p = F.pad(img[:, None], (1, 1, 1, 1), mode="replicate")[:, 0]
-        return p[:, 1:-1, 2:] - p[:, 1:-1, :-2], p[:, 2:, 1:-1] - p[:, :-2, 1:-1]
-    dx = torch.empty_like(img)
-    dy = torch.empty_like(img)
-    torch.sub(img[:, :, 2:], img[:, :, :-2], out=dx[:, :, 1:-1])
-    torch.sub(img[:, :, 1:2], img[:, :, 0:1], out=dx[:, :, 0:1])
-    torch.sub(img[:, :, -1:], img[:, :, -2:-1], out=dx[:, :, -1:])
-    torch.sub(img[:, 2:], img[:, :-2], out=dy[:, 1:-1])
-    torch.sub(img[:, 1:2], img[:, 0:1], out=dy[:, 0:1])
-    torch.sub(img[:, -1:], img[:, -2:-1], out=dy[:, -1:])
-    return dx, dy
+    from kornia.filters import spatial_gradient
+
+    g = spatial_gradient(img[:, None], mode="diff", normalized=False)[:, 0]  # (B, 2, m, n)
+    return g[:, 0], g[:, 1]
 
 
 def _orientation_hist_torch(img: torch.Tensor, n_orientations: int) -> torch.Tensor:
@@ -159,6 +198,7 @@ def hog(
     resize: str = "1/sigma",
     magnitude: str = "mean",
     _checked: bool = False,
+    _ops=None,
 ) -> torch.Tensor:
     """Simplified multi-scale HOG of a batch of cells.
 
@@ -200,16 +240,10 @@ def hog(
     b, _, h, w = cells.shape
     if b == 0:
         return cells.new_zeros((0, len(scales) * n_orientations))
-    rows, cols_all, widths, rows64, cols64, identity = _resize_ops(h, w, scales, resize)
-    dtype = torch.float64 if cells.dtype == torch.float64 else torch.float32
-    x = cells[:, 0].to(dtype)
-    if dtype == torch.float64:
-        rows, cols_all = rows64, cols64
-    desc = torch.cat(
-        [_hog_block(x[i : i + _SUB_BATCH], rows, cols_all, widths, identity, n_orientations, magnitude)
-         for i in range(0, b, _SUB_BATCH)]  # sub-batches keep intermediates in cache
-    )
-    desc = rotate_invariant(desc, ri).flatten(1)
+    if _ops is None:
+        plan = _resize_plan(h, w, tuple(scales), resize)
+        _ops = [torch.from_numpy(r) for r in plan.rows.values()], torch.from_numpy(plan.cols), plan
+    desc = _hog_descriptors(cells, *_ops, n_orientations, magnitude, ri)
     if normalize == "l1":
         desc = desc / desc.sum(1, keepdim=True).clamp_min(1e-12)
     elif normalize == "l2":
@@ -220,9 +254,19 @@ def hog(
 class HOG(Descriptor):
     """Simplified HOG as a module: ``(B, 1, h, w) -> (B, 32)``.
 
-    Args: as :func:`hog`. ``mode`` is accepted for a uniform API; HOG's
-    ``describe_image`` always tiles (its per-cell cost is already tiny and a
-    per-cell resize must not mix neighbouring cells).
+    Args: as :func:`hog`, and ``cell_size``, the cell side whose resize
+    matrices the module holds as buffers (default 50, the thesis's cells).
+    ``mode`` is accepted for a uniform API; HOG's ``describe_image`` always
+    tiles (its per-cell cost is already tiny and a per-cell resize must not
+    mix neighbouring cells).
+
+    Buffers (float64, not saved in the ``state_dict``: they follow from the
+    options): ``resize_rows_{s}`` the ``(m_s, cell_size)`` row matrix of each
+    resized scale ``s`` and ``resize_cols`` the column matrices of those
+    scales stacked, ``(cell_size, sum m_s)``. These are the tensors forward
+    computes with, on their device and cast to the input's dtype, so
+    ``HOG().to(device)`` runs there. Cells of another size take matrices
+    built for their size (cached on the CPU) and moved to their device.
 
     Example:
         >>> HOG(ri="local")(torch.rand(2, 1, 50, 50)).shape
@@ -240,6 +284,7 @@ class HOG(Descriptor):
         resize: str = "1/sigma",
         magnitude: str = "mean",
         mode: str = "cell",
+        cell_size: int = 50,
     ):
         super().__init__(mode)
         self.scales = check_scales(scales)
@@ -252,9 +297,15 @@ class HOG(Descriptor):
         self.n_orientations, self.ri, self.normalize = n_orientations, ri, normalize
         self.resize, self.magnitude = resize, magnitude
         self.out_dim = len(self.scales) * n_orientations
-        # The [-1 0 1] derivative is applied by slicing; kept as a buffer so
-        # the module shows (and saves) the exact kernel it uses.
-        self.register_buffer("derivative", torch.tensor([-1.0, 0.0, 1.0]), persistent=False)
+        if isinstance(cell_size, bool) or not isinstance(cell_size, int) or cell_size < self.min_size:
+            raise ValueError(f"cell_size: expected an integer of at least {self.min_size} (the smallest cell "
+                             f"these scales allow), got {cell_size!r}")
+        self.cell_size = cell_size
+        self._plan = _resize_plan(cell_size, cell_size, self.scales, resize)
+        # Copies: the plan is shared (cached) and a module's buffers are its own.
+        for s, r in self._plan.rows.items():
+            self.register_buffer(f"resize_rows_{s}", torch.tensor(r), persistent=False)
+        self.register_buffer("resize_cols", torch.tensor(self._plan.cols), persistent=False)
 
     @property
     def min_size(self) -> int:
@@ -274,8 +325,11 @@ class HOG(Descriptor):
         return cls(cfg.scales, cfg.n_orientations, cfg.ri, cfg.normalize, cfg.resize, cfg.hog_magnitude, cfg.mode)
 
     def _describe(self, cells):
+        ops = None
+        if cells.shape[-2:] == (self.cell_size, self.cell_size):
+            ops = [getattr(self, f"resize_rows_{s}") for s in self._plan.rows], self.resize_cols, self._plan
         return hog(cells, self.scales, self.n_orientations, self.ri, self.normalize, self.resize, self.magnitude,
-                   _checked=True)
+                   _checked=True, _ops=ops)
 
     def _repr_fields(self):
         return dict(scales=self.scales, n_orientations=self.n_orientations, ri=self.ri, normalize=self.normalize,

@@ -9,17 +9,18 @@ takes them: on the CPU and not tracked by autograd; everything else takes
 the torch ops, which stay the definition (any device, differentiable), and
 the tests check the kernels against them (docs/descriptors.md).
 
-- :func:`hog_histograms`: HOG gradients, magnitudes and binning.
+- :func:`hog_histograms`: HOG gradients, magnitudes and binning (:func:`hog_histograms_banded`:
+  with the resize's row pass); :func:`hog_finish`: constant cells and rotational invariance.
 - :func:`gabor_mean_magnitudes`: GIST's recombination of separable Gabor responses.
 - :func:`mr8_texton_histograms`: MR8 maxima, nearest texton and counts.
-- :func:`smallest_k_grouped`: the second stage of the exact top-k of the k-NN.
+- :func:`smallest_k_update`: the exact running top-k of the k-NN, one distance tile at a time.
 """
 
 from __future__ import annotations
 
 import torch
 
-__all__ = ["fused_cpu", "hog_histograms", "gabor_mean_magnitudes", "mr8_texton_histograms", "smallest_k_grouped"]
+__all__ = ["fused_cpu", "hog_histograms", "hog_histograms_banded", "banded_rows_apply", "hog_finish", "gabor_mean_magnitudes", "mr8_texton_histograms", "smallest_k_update"]
 
 
 def fused_cpu(t: torch.Tensor) -> bool:
@@ -31,6 +32,27 @@ def fused_cpu(t: torch.Tensor) -> bool:
 def hog_histograms(*args, **kwargs):
     """See :func:`asas_torch.kernels.hog.hog_histograms`."""
     from .hog import hog_histograms as kernel
+
+    return kernel(*args, **kwargs)
+
+
+def hog_histograms_banded(*args, **kwargs):
+    """See :func:`asas_torch.kernels.hog.hog_histograms_banded`."""
+    from .hog import hog_histograms_banded as kernel
+
+    return kernel(*args, **kwargs)
+
+
+def banded_rows_apply(*args, **kwargs):
+    """See :func:`asas_torch.kernels.hog.banded_rows_apply`."""
+    from .hog import banded_rows_apply as kernel
+
+    return kernel(*args, **kwargs)
+
+
+def hog_finish(*args, **kwargs):
+    """See :func:`asas_torch.kernels.hog.hog_finish`."""
+    from .hog import hog_finish as kernel
 
     return kernel(*args, **kwargs)
 
@@ -49,8 +71,8 @@ def mr8_texton_histograms(*args, **kwargs):
     return kernel(*args, **kwargs)
 
 
-def smallest_k_grouped(*args, **kwargs):
-    """See :func:`asas_torch.kernels.select.smallest_k_grouped`."""
-    from .select import smallest_k_grouped as kernel
+def smallest_k_update(*args, **kwargs):
+    """See :func:`asas_torch.kernels.select.smallest_k_update`."""
+    from .select import smallest_k_update as kernel
 
     return kernel(*args, **kwargs)

@@ -14,20 +14,34 @@ Threads: a kernel runs on ``torch.get_num_threads()`` cores, and serially
 with one thread, so a forked worker (one torch thread) never starts a
 thread pool.
 
-HOG: binning without an arctangent. The orientation is folded into [0, 180) by
-flipping ``(dx, dy)`` to the upper half-plane; the bin edges are
-``beta_k = width / 2 + k * width`` (k = 0 .. n-1) and a folded gradient lies
-at or above edge k iff ``cos(beta_k) * dy - sin(beta_k) * dx >= 0`` (the sign
-of a 2-D cross product; both angles lie in [0, 180), so the test is exact up
-to rounding at the edge itself). With ``T`` the sum of all magnitudes and
-``S_k`` the sum of the magnitudes at or above edge k, bin k >= 1 holds
-``S_{k-1} - S_k`` and bin 0 (which wraps around 180) holds
-``T - S_0 + S_{n-1}``. Every sum is a branch-free reduction the compiler
-vectorises, where a per-pixel ``hist[bin] += mag`` would not vectorise. The
-sums are kept per cell in the input's dtype and combined in float64.
+HOG: binning without an arctangent. The orientation is folded into [0, 180);
+the bin edges are ``beta_k = width / 2 + k * width`` (k = 0 .. n-1) and
+``S_k``, the sum of the magnitudes at or above edge k, gives bin k >= 1 as
+``S_{k-1} - S_k`` and bin 0 (which wraps around 180) as ``T - S_0 + S_{n-1}``
+(``T`` the sum of all magnitudes). The edges are symmetric about 90 deg
+(``beta_{n-1-k} = 180 - beta_k``), so only those at or below 90 are tested,
+on ``(|dx|, |dy|)``: the orientation folded into [0, 90], at or above edge k
+iff ``cos(beta_k) |dy| - sin(beta_k) |dx| >= 0`` (the sign of a 2-D cross
+product, exact up to rounding at the edge itself). A pixel with
+``dx * dy < 0`` has its orientation ``180 - folded`` in (90, 180): with
+``U_k`` the magnitudes at or above edge k folded, ``B_k`` the same over such
+pixels and ``T_Q`` their total, ``S_k = U_k - B_k + T_Q`` for the low edges
+and ``S_k = T_Q - B_{n-1-k}`` for the high ones. Four low edges (all eight
+sums) share one pass over the pixels: for 8 orientations one pass instead of
+a flip pass and two of four edges (measured 8 % faster per kernel call).
+Every sum is a branch-free reduction the compiler vectorises, where a
+per-pixel ``hist[bin] += mag`` would not. The sums are kept per cell in the
+input's dtype and combined in float64.
 
 Borders are replicated (one-sided differences on the edge rows and columns),
 exactly as :func:`asas_torch.descriptors.hog._gradients`.
+
+:func:`hog_histograms_banded` also does the row pass of HOG's resize, per
+cell while it is in cache: the antialiased resize matrices have a few
+non-zero weights per row (6, 14 and 24 of 50 for the 25, 12 and 8 px
+scales), so the pass is banded, from the column pass that torch's GEMM
+leaves (1.6-1.8 us per cell against 2.3-2.4 for the batched row GEMMs),
+and the small images never go to memory.
 """
 
 from __future__ import annotations
@@ -41,75 +55,82 @@ import torch
 
 from ._common import OPTS, run
 
-__all__ = ["hog_histograms"]
+__all__ = ["hog_histograms", "hog_histograms_banded", "banded_rows_apply", "hog_finish", "RI_CODES"]
+
+#: ``ri`` of :func:`hog_finish`, as in :func:`asas_torch.descriptors.rotate_invariant`.
+RI_CODES = {"none": 0, "local": 1, "global": 2}
 
 
 @numba.njit(**OPTS)
-def _sub(a, b, out):  # pragma: no cover - compiled
-    for j in range(out.shape[0]):
-        out[j] = a[j] - b[j]
-
-
-@numba.njit(**OPTS)
-def _cell_hist(f, n, cb, sb, dxs, dys, mags, dst, scale):  # pragma: no cover - compiled
-    # One image, flat (m * n,) with rows of n -> dst[:K] = its K bins times
-    # ``scale``. dxs, dys, mags: flat scratch of at least m * n.
-    # The differences run over the whole image through shifted views, every
-    # index a bare loop counter: an index like ``j - n`` makes Numba check
-    # for negative (wrap-around) indices on each access, which kept this
-    # pass scalar and three times slower.
-    npx = f.shape[0]
+def _cell_hist(f, npx, n, cb, sb, dxs, dys, ups, bqs, dst, scale):  # pragma: no cover - compiled
+    # One image, flat: f[:npx] with rows of n -> dst[:K] = its K bins times
+    # ``scale``. dxs, dys: flat scratch of at least npx; ups, bqs: of the
+    # padded edge count (cb).
+    # The differences index with unsigned integers: Numba tests a signed
+    # index that may be negative (``j - n``) for wrap-around on every access,
+    # which kept this pass scalar and three times slower, and the shifted
+    # views used before instead cost reference counting per view (250 ns per
+    # image: 53 against 258 ns for an 8x8 image, 663 against 1,120 for 50x50).
     m = npx // n
     zero = f[0] - f[0]
-    if m > 2:
-        _sub(f[2 * n :], f[: npx - 2 * n], dys[n : npx - n])
-    _sub(f[n : 2 * n], f[:n], dys[:n])  # replicated borders: one-sided
-    _sub(f[npx - n : npx], f[npx - 2 * n : npx - n], dys[npx - n : npx])
-    if n > 2:
-        _sub(f[2:], f[: npx - 2], dxs[1 : npx - 1])  # row ends are fixed below
+    un, upx, u0, u1 = np.uint64(n), np.uint64(npx), np.uint64(0), np.uint64(1)
+    for j in range(un, upx - un):
+        dys[j] = f[j + un] - f[j - un]
+    for j in range(u0, un):  # replicated borders: one-sided
+        dys[j] = f[j + un] - f[j]
+    for j in range(upx - un, upx):
+        dys[j] = f[j] - f[j - un]
+    for j in range(u1, upx - u1):  # row ends are fixed below
+        dxs[j] = f[j + u1] - f[j - u1]
     for r in range(m):
         e = r * n
         dxs[e] = f[e + 1] - f[e]
         dxs[e + n - 1] = f[e + n - 1] - f[e + n - 2]
+    # The edges at or below 90 deg, four per pass over the pixels, on the
+    # orientation folded into [0, 90] (|dx|, |dy|); the pixels whose
+    # orientation lies in (90, 180) (dx dy < 0) are summed apart, in ``b*``,
+    # which gives the edges above 90 deg by symmetry (module docstring).
     total = zero
-    for j in range(npx):
-        dx = dxs[j]
-        dy = dys[j]
-        mg = math.sqrt(dx * dx + dy * dy)
-        flip = (dy < 0) | ((dy == 0) & (dx < 0))
-        dxs[j] = -dx if flip else dx
-        dys[j] = -dy if flip else dy
-        mags[j] = mg
-        total += mg
-    # S_k into dst[k]: four edges per pass over the pixels (a third faster
-    # than one per pass: the pixels are read from memory half as often).
-    k_count = cb.shape[0]
-    k4 = k_count - k_count % 4
-    for k in range(0, k4, 4):
-        c0, c1, c2, c3 = cb[k], cb[k + 1], cb[k + 2], cb[k + 3]
-        s0, s1, s2, s3 = sb[k], sb[k + 1], sb[k + 2], sb[k + 3]
-        a0 = zero
-        a1 = zero
-        a2 = zero
-        a3 = zero
+    second = zero  # T_Q
+    low = cb.shape[0]
+    for g in range(0, low, 4):
+        c0, c1, c2, c3 = cb[g], cb[g + 1], cb[g + 2], cb[g + 3]
+        s0, s1, s2, s3 = sb[g], sb[g + 1], sb[g + 2], sb[g + 3]
+        u0 = u1 = u2 = u3 = b0 = b1 = b2 = b3 = t = tq = zero
         for j in range(npx):
-            dy = dys[j]
             dx = dxs[j]
-            mg = mags[j]
-            a0 += mg if c0 * dy - s0 * dx >= 0 else zero
-            a1 += mg if c1 * dy - s1 * dx >= 0 else zero
-            a2 += mg if c2 * dy - s2 * dx >= 0 else zero
-            a3 += mg if c3 * dy - s3 * dx >= 0 else zero
-        dst[k], dst[k + 1], dst[k + 2], dst[k + 3] = a0, a1, a2, a3
-    for k in range(k4, k_count):
-        ck = cb[k]
-        sk = sb[k]
-        a0 = zero
-        for j in range(npx):
-            a0 += mags[j] if ck * dys[j] - sk * dxs[j] >= 0 else zero
-        dst[k] = a0
-    # Bin k = S_{k-1} - S_k, in place from the top (float64: the difference
-    # of two sums; rounding can leave -1e-8 in an empty bin); bin 0 wraps.
+            dy = dys[j]
+            mg = math.sqrt(dx * dx + dy * dy)
+            mq = mg if dx * dy < 0 else zero
+            ax = abs(dx)
+            ay = abs(dy)
+            t += mg
+            tq += mq
+            e0 = c0 * ay - s0 * ax >= 0
+            e1 = c1 * ay - s1 * ax >= 0
+            e2 = c2 * ay - s2 * ax >= 0
+            e3 = c3 * ay - s3 * ax >= 0
+            u0 += mg if e0 else zero
+            u1 += mg if e1 else zero
+            u2 += mg if e2 else zero
+            u3 += mg if e3 else zero
+            b0 += mq if e0 else zero
+            b1 += mq if e1 else zero
+            b2 += mq if e2 else zero
+            b3 += mq if e3 else zero
+        total, second = t, tq
+        ups[g], ups[g + 1], ups[g + 2], ups[g + 3] = u0, u1, u2, u3
+        bqs[g], bqs[g + 1], bqs[g + 2], bqs[g + 3] = b0, b1, b2, b3
+    # S_k (the sum at or above edge k) into dst[k], then bin k = S_{k-1} -
+    # S_k in place from the top (float64: differences of sums; rounding can
+    # leave -1e-8 in an empty bin); bin 0 wraps: T - S_0 + S_{K-1}.
+    k_count = dst.shape[0]
+    n_low = (k_count + 1) // 2
+    tq64 = float(second)
+    for k in range(n_low):
+        dst[k] = float(ups[k]) - float(bqs[k]) + tq64
+    for k in range(n_low, k_count):
+        dst[k] = tq64 - float(bqs[k_count - 1 - k])
     first = float(dst[0])
     last = float(dst[k_count - 1])
     for k in range(k_count - 1, 0, -1):
@@ -125,10 +146,11 @@ def _hog_serial(imgs, widths, cb, sb, scales, out):  # pragma: no cover - compil
         size = max(size, imgs[s].shape[1])
     dxs = np.empty(size, imgs[0].dtype)
     dys = np.empty(size, imgs[0].dtype)
-    mags = np.empty(size, imgs[0].dtype)
+    ups = np.empty(cb.shape[0], imgs[0].dtype)
+    bqs = np.empty(cb.shape[0], imgs[0].dtype)
     for i in range(out.shape[0]):
         for s in range(len(imgs)):
-            _cell_hist(imgs[s][i], widths[s], cb, sb, dxs, dys, mags, out[i, s], scales[s])
+            _cell_hist(imgs[s][i], imgs[s].shape[1], widths[s], cb, sb, dxs, dys, ups, bqs, out[i, s], scales[s])
 
 
 @numba.njit(parallel=True, **OPTS)
@@ -139,17 +161,237 @@ def _hog_parallel(imgs, widths, cb, sb, scales, out):  # pragma: no cover - comp
     for i in numba.prange(out.shape[0]):
         dxs = np.empty(size, imgs[0].dtype)
         dys = np.empty(size, imgs[0].dtype)
-        mags = np.empty(size, imgs[0].dtype)
+        ups = np.empty(cb.shape[0], imgs[0].dtype)
+        bqs = np.empty(cb.shape[0], imgs[0].dtype)
         for s in range(len(imgs)):
-            _cell_hist(imgs[s][i], widths[s], cb, sb, dxs, dys, mags, out[i, s], scales[s])
+            _cell_hist(imgs[s][i], imgs[s].shape[1], widths[s], cb, sb, dxs, dys, ups, bqs, out[i, s], scales[s])
 
+
+@numba.njit(**OPTS)
+def _rows_banded(t, tw, start, mw, mh, starts, first, weights, offset, taps, v):  # pragma: no cover - compiled
+    # The row pass of one resized scale: v[i * mw + c] = sum_k W[i, k] *
+    # t[(S[i] + k) * tw + start + c] for the mh output rows, from the cell's
+    # column pass t (rows of tw: every scale side by side), S = starts[first:]
+    # and W = weights[offset:] by rows of taps. The band of a row holds all
+    # its non-zero weights (taps, a multiple of four; four per pass over the
+    # row); unsigned indices and no views (see _cell_hist).
+    u0, u1, u2, u3, u4 = np.uint64(0), np.uint64(1), np.uint64(2), np.uint64(3), np.uint64(4)
+    utw, umw, ut = np.uint64(tw), np.uint64(mw), np.uint64(taps)
+    ust, ufirst, uoff = np.uint64(start), np.uint64(first), np.uint64(offset)
+    for i in range(u0, np.uint64(mh)):
+        o = i * umw
+        wk = uoff + i * ut
+        for g in range(u0, ut, u4):
+            w0, w1, w2, w3 = weights[wk + g], weights[wk + g + u1], weights[wk + g + u2], weights[wk + g + u3]
+            b0 = (np.uint64(starts[ufirst + i]) + g) * utw + ust
+            b1 = b0 + utw
+            b2 = b1 + utw
+            b3 = b2 + utw
+            if g == u0:
+                for c in range(u0, umw):
+                    v[o + c] = w0 * t[b0 + c] + w1 * t[b1 + c] + w2 * t[b2 + c] + w3 * t[b3 + c]
+            else:
+                for c in range(u0, umw):
+                    v[o + c] += w0 * t[b0 + c] + w1 * t[b1 + c] + w2 * t[b2 + c] + w3 * t[b3 + c]
+
+
+@numba.njit(**OPTS)
+def _banded_cell(x, t, w, tw, plan, starts, weights, cb, sb, v, dxs, dys, ups, bqs, dst, scales):  # pragma: no cover
+    # plan[s] = (resized, column start, m_w, m_h, offset in starts, taps,
+    # offset in weights); a scale that is not resized is the cell itself.
+    for s in range(plan.shape[0]):
+        if plan[s, 0]:
+            mw, mh = plan[s, 2], plan[s, 3]
+            _rows_banded(t, tw, plan[s, 1], mw, mh, starts, plan[s, 4], weights, plan[s, 6], plan[s, 5], v)
+            _cell_hist(v, mh * mw, mw, cb, sb, dxs, dys, ups, bqs, dst[s], scales[s])
+        else:
+            _cell_hist(x, x.shape[0], w, cb, sb, dxs, dys, ups, bqs, dst[s], scales[s])
+
+
+@numba.njit(**OPTS)
+def _banded_serial(xs, ts, w, tw, plan, starts, weights, cb, sb, scales, size, out):  # pragma: no cover - compiled
+    dt = xs.dtype
+    v, dxs, dys = np.empty(size, dt), np.empty(size, dt), np.empty(size, dt)
+    ups, bqs = np.empty(cb.shape[0], dt), np.empty(cb.shape[0], dt)
+    for i in range(out.shape[0]):
+        _banded_cell(xs[i], ts[i], w, tw, plan, starts, weights, cb, sb, v, dxs, dys, ups, bqs, out[i], scales)
+
+
+@numba.njit(parallel=True, **OPTS)
+def _banded_parallel(xs, ts, w, tw, plan, starts, weights, cb, sb, scales, size, out):  # pragma: no cover - compiled
+    dt = xs.dtype
+    for i in numba.prange(out.shape[0]):
+        v, dxs, dys = np.empty(size, dt), np.empty(size, dt), np.empty(size, dt)
+        ups, bqs = np.empty(cb.shape[0], dt), np.empty(cb.shape[0], dt)
+        _banded_cell(xs[i], ts[i], w, tw, plan, starts, weights, cb, sb, v, dxs, dys, ups, bqs, out[i], scales)
+
+
+@lru_cache(maxsize=64)
+def _row_bands(key):
+    # key: (shape, dtype, bytes) of each row matrix, so the cache follows the
+    # matrices' contents (a module's buffers may be changed in place).
+    # Row i's band starts at its first non-zero weight (moved left where it
+    # would pass the last input row) and is ``taps`` long, the widest row's
+    # span rounded up to a multiple of four: it holds every non-zero weight
+    # of the row, the rest are the matrix's own zeros. None where a band
+    # would be longer than the input (cells under four rows).
+    bands = []
+    for shape, dtype, data in key:
+        r = np.frombuffer(data, dtype=dtype).reshape(shape)
+        n = shape[1]
+        nz = [np.flatnonzero(row) for row in r]
+        span = max([int(z[-1] - z[0] + 1) for z in nz if z.size] or [1])
+        taps = -(-span // 4) * 4
+        if taps > n:
+            return None
+        starts = np.array([min(int(z[0]) if z.size else 0, n - taps) for z in nz], dtype=np.int64)
+        weights = np.stack([r[i, st : st + taps] for i, st in enumerate(starts)])
+        bands.append((starts, np.ascontiguousarray(weights), taps))
+    return tuple(bands)
+
+
+def banded_rows_apply(rows) -> bool:
+    """Whether :func:`hog_histograms_banded` takes these row matrices (each
+    row's non-zero band fits the input: cells of at least four rows)."""
+    return _row_bands(_key(rows)) is not None
+
+
+def _key(rows):
+    arrays = [np.ascontiguousarray(r.detach().numpy()) for r in rows]
+    return tuple((a.shape, a.dtype.str, a.tobytes()) for a in arrays)
+
+
+def hog_histograms_banded(cells, columns, rows, widths, identity, n_orientations: int, scales) -> torch.Tensor:
+    """Orientation histograms of every HOG scale, with the row pass of the
+    resize done here per cell, banded (a row's few non-zero weights), while
+    the cell is in cache, and the column pass given.
+
+    Args:
+        cells: ``(B, h, w)`` CPU cells (the scales that are not resized).
+        columns: ``(B, h, W)``: ``cells @ C`` for the column matrices of the
+            resized scales side by side, in order (``W`` at least the sum
+            of ``widths``).
+        rows: the ``(m_h, h)`` row matrix of each resized scale, in order
+            (:func:`banded_rows_apply` must hold).
+        widths: the width ``m_w`` of each resized scale.
+        identity: per scale, whether it is the cell itself (not resized).
+        n_orientations, scales: as :func:`hog_histograms`.
+
+    Returns:
+        ``(B, S, K)``: :func:`hog_histograms` of the cells and of the images
+        ``rows[k] @ columns[:, :, block k]``, to rounding (each sum runs over
+        the band, not over every input row).
+    """
+    bands = _row_bands(_key(rows))
+    if bands is None:
+        raise ValueError("hog_histograms_banded: a row band is longer than the cells (under four rows)")
+    x = np.ascontiguousarray(cells.detach().numpy())
+    t = np.ascontiguousarray(columns.detach().numpy())
+    if t.dtype != x.dtype or t.shape[:2] != x.shape[:2]:
+        raise ValueError(f"hog_histograms_banded: columns must match the cells' dtype, batch and rows, got "
+                         f"{t.dtype} {t.shape} for {x.dtype} {x.shape}")
+    if x.shape[1] < 2 or x.shape[2] < 2 or sum(widths) > t.shape[2] or len(bands) != len(widths):
+        raise ValueError(f"hog_histograms_banded: cells {x.shape[1:]} (at least 2x2), {t.shape[2]} columns for "
+                         f"widths {list(widths)}, {len(bands)} row matrices")
+    plan, starts, weights = [], [], []
+    k = col = n_rows = n_weights = 0
+    for same in identity:
+        if same:
+            plan.append((0, 0, 0, 0, 0, 0, 0))
+            continue
+        st, wt, taps = bands[k]
+        if wt.shape[0] < 2 or widths[k] < 2:
+            raise ValueError(f"hog_histograms_banded: resized images must be at least 2x2, got "
+                             f"{wt.shape[0]}x{widths[k]}")
+        plan.append((1, col, widths[k], wt.shape[0], n_rows, taps, n_weights))
+        starts.append(st)
+        weights.append(wt.ravel())
+        col += widths[k]
+        n_rows += wt.shape[0]
+        n_weights += wt.size
+        k += 1
+    dtype = x.dtype
+    starts = np.concatenate(starts) if starts else np.zeros(1, np.int64)
+    weights = np.concatenate(weights).astype(dtype) if weights else np.zeros(1, dtype)
+    cb, sb = _edges(n_orientations, dtype.str)
+    out = np.empty((x.shape[0], len(identity), n_orientations), dtype)
+    size = max([x.shape[1] * x.shape[2]] + [p[2] * p[3] for p in plan])
+    run(_banded_serial, _banded_parallel, out.shape[0], x.reshape(x.shape[0], -1), t.reshape(t.shape[0], -1),
+        x.shape[2], t.shape[2], np.asarray(plan, np.int64), starts, weights, cb, sb,
+        np.asarray(scales, np.float64), size, out)
+    return torch.from_numpy(out)
+
+
+@numba.njit(**OPTS)
+def _finish(hist, constant_scale, ri, out):  # pragma: no cover - compiled
+    # hist (B, S, K) -> out (B, S * K): a cell whose bins at constant_scale
+    # are all zero (a constant cell, see the descriptor) is zeroed; then the
+    # bins of each scale are rolled left by the first maximal bin (local) or
+    # that of the sums over the scales (global, summed in scale order).
+    n_cells, n_scales, k_count = hist.shape
+    for i in range(n_cells):
+        h = hist[i]
+        o = out[i]
+        if constant_scale >= 0:
+            nonzero = False
+            for k in range(k_count):
+                nonzero |= h[constant_scale, k] != 0
+            if not nonzero:
+                o[:] = 0
+                continue
+        shift = 0
+        if ri == 2:
+            best = h[0, 0]
+            for k in range(k_count):
+                total = h[0, k]
+                for s in range(1, n_scales):
+                    total += h[s, k]
+                if k == 0 or total > best:
+                    best = total
+                    shift = k
+        for s in range(n_scales):
+            if ri == 1:
+                shift = 0
+                for k in range(1, k_count):
+                    if h[s, k] > h[s, shift]:
+                        shift = k
+            base = s * k_count
+            for k in range(k_count):
+                j = k + shift
+                o[base + k] = h[s, j - k_count if j >= k_count else j]
+
+
+def hog_finish(hist: torch.Tensor, constant_scale: int, ri: str) -> torch.Tensor:
+    """Zero the constant cells and apply rotational invariance, in one pass.
+
+    Args:
+        hist: ``(B, S, K)`` CPU histograms (:func:`hog_histograms`).
+        constant_scale: the scale whose all-zero bins mark a constant cell
+            (the cell's own size), or -1 for none.
+        ri: "none", "local" or "global" (ties: the first maximal bin).
+
+    Returns:
+        ``(B, S * K)``: the same numbers as zeroing those cells, then
+        :func:`asas_torch.descriptors.rotate_invariant` and ``flatten(1)``.
+    """
+    if ri not in RI_CODES:
+        raise ValueError(f"ri={ri!r}: expected one of {', '.join(RI_CODES)}")
+    h = np.ascontiguousarray(hist.detach().numpy())
+    out = np.empty((h.shape[0], h.shape[1] * h.shape[2]), h.dtype)
+    _finish(h, int(constant_scale), RI_CODES[ri], out)
+    return torch.from_numpy(out)
 
 
 @lru_cache(maxsize=16)
 def _edges(n_orientations: int, dtype: str):
+    # The edges at or below 90 deg, padded to a multiple of four with an edge
+    # only a zero gradient (weight zero) lies on: -|dy| - |dx| >= 0.
     width = math.pi / n_orientations
-    edges = width / 2 + width * np.arange(n_orientations)
-    return np.cos(edges).astype(dtype), np.sin(edges).astype(dtype)
+    edges = width / 2 + width * np.arange((n_orientations + 1) // 2)
+    pad = -len(edges) % 4
+    cos = np.concatenate([np.cos(edges), np.full(pad, -1.0)])
+    sin = np.concatenate([np.sin(edges), np.full(pad, 1.0)])
+    return cos.astype(dtype), sin.astype(dtype)
 
 
 def hog_histograms(images, n_orientations: int, scales) -> torch.Tensor:
