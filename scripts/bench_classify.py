@@ -1,19 +1,15 @@
 """Benchmarks of the classification hot paths, each against its peer measured
-in the same run.
+in the same run. (The k-NN itself, against FAISS and scikit-learn at 10,000
+and 100,000 library cells, is ``scripts/bench_knn.py``.)
 
-1. k-NN (k = 25, 32-d) on many query cells against a 10,000-cell library:
-   ours (`asas_torch.classify.knn`) vs scikit-learn's
-   ``KNeighborsClassifier(algorithm="brute")`` and FAISS ``IndexFlatL2`` (+ the
-   same majority vote), with the share of identical predictions.
-   Target: >= 1.3x scikit-learn and >= FAISS.
-2. ``classify_archive`` (the engine of ``asas classify``) on a synthetic
+1. ``classify_archive`` (the engine of ``asas classify``) on a synthetic
    archive of 500x500 PNGs vs merely decoding the same images with
    ``read_image``. Target: >= 70% of the decode rate. Peak memory (max RSS of
    a fresh process) for the archive and for a quarter of it, to show it does
    not grow with the archive. The same archive on Dask (``--dask local:2``,
    a LocalCluster of two single-threaded workers): images/s against the
    local path (target >= 85%) and identical labels.
-3. Real 1024x1024 16-bit PDS products (copies of the MSL RAD / RAS and MER
+2. Real 1024x1024 16-bit PDS products (copies of the MSL RAD / RAS and MER
    FFL products in ``../shared/data/pds``) through ``classify_archive`` with
    the pretrained HOG library, against merely reading them (one process,
    and as many processes as classify uses). Target: >= 70%.
@@ -24,8 +20,8 @@ each loading the compiled descriptor kernels: about 0.6 s of a 3 s run at
 400 images) would otherwise weigh more than the per-image work.
 
 Usage:
-    python scripts/bench_classify.py --quick      # 100k queries, 2,000 images (under a minute)
-    python scripts/bench_classify.py              # 1M queries, 2,000 images
+    python scripts/bench_classify.py --quick      # 2,000 images, 120 PDS products
+    python scripts/bench_classify.py              # 2,000 images, 300 PDS products
 """
 
 from __future__ import annotations
@@ -39,65 +35,9 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-
-
-def bench_knn(n_queries: int, n_lib: int = 10_000, dim: int = 32, k: int = 25, seed: int = 0, repeats: int = 2) -> dict:
-    import torch
-    from sklearn.neighbors import KNeighborsClassifier
-
-    from asas_torch.classify.knn import KNNClassifier, vote
-
-    rng = np.random.default_rng(seed)
-    lib = rng.standard_normal((n_lib, dim)).astype(np.float32)
-    y = rng.integers(0, 3, n_lib)
-    q = rng.standard_normal((n_queries, dim)).astype(np.float32)
-    res: dict = {"n_queries": n_queries, "n_library": n_lib, "dim": dim, "k": k,
-                 "torch_threads": torch.get_num_threads()}
-
-    try:
-        import faiss
-    except ImportError:
-        faiss = None
-    ours = KNNClassifier(k).fit(torch.from_numpy(lib), torch.from_numpy(y), 3)
-    ours.predict(torch.from_numpy(q[:2000]))  # warm-up
-    sk = KNeighborsClassifier(k, algorithm="brute").fit(lib, y)
-    index = None
-    if faiss is not None:
-        index = faiss.IndexFlatL2(dim)
-        index.add(lib)
-        res["faiss_threads"] = faiss.omp_get_max_threads()
-    best = {"ours": 0.0, "sklearn": 0.0, "faiss": 0.0}
-    # Interleaved repeats, best of each: the machine's load moves between runs.
-    for _ in range(repeats):
-        t = time.perf_counter()
-        p_ours = ours.predict(torch.from_numpy(q)).numpy()
-        best["ours"] = max(best["ours"], n_queries / (time.perf_counter() - t))
-        t = time.perf_counter()
-        p_sk = sk.predict(q)
-        best["sklearn"] = max(best["sklearn"], n_queries / (time.perf_counter() - t))
-        if index is not None:
-            t = time.perf_counter()
-            _, idx = index.search(q, k)
-            p_f = vote(torch.from_numpy(y)[torch.from_numpy(idx)], 3)[0].numpy()
-            best["faiss"] = max(best["faiss"], n_queries / (time.perf_counter() - t))
-    res["repeats"] = repeats
-    res["ours_qps"], res["sklearn_qps"] = best["ours"], best["sklearn"]
-    res["faiss_qps"] = best["faiss"] if index is not None else None
-    proba = sk.predict_proba(q)
-    top = np.sort(proba, 1)
-    untied = top[:, -1] > top[:, -2]
-    res["agree_sklearn"] = float((p_ours == p_sk).mean())
-    res["agree_sklearn_untied_votes"] = float((p_ours[untied] == p_sk[untied]).mean())
-    if index is not None:
-        res["agree_faiss"] = float((p_ours == p_f).mean())
-    res["speedup_vs_sklearn"] = res["ours_qps"] / res["sklearn_qps"]
-    if res.get("faiss_qps"):
-        res["speedup_vs_faiss"] = res["ours_qps"] / res["faiss_qps"]
-    return res
 
 
 def make_archive(root: Path, n_images: int, seed: int = 0, n_unique: int = 20) -> list[Path]:
@@ -293,11 +233,8 @@ def bench_pds(n_products: int, workdir: Path, pds_root: Path, workers: int, thre
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="100k k-NN queries instead of 1M (the archive stays 2,000 images)")
-    ap.add_argument("--queries", type=int, help="k-NN queries (default 1,000,000; quick 100,000)")
+    ap.add_argument("--quick", action="store_true", help="120 PDS products instead of 300 (the archive stays 2,000 images)")
     ap.add_argument("--images", type=int, default=2_000, help="archive images (default 2,000, also with --quick)")
-    ap.add_argument("--skip-knn", action="store_true")
-    ap.add_argument("--repeats", type=int, default=2, help="interleaved k-NN repeats, best of each (default 2)")
     ap.add_argument("--workers", type=int, default=None,
                     help="worker processes for classify (default: as `asas classify`, one per core up to 4)")
     ap.add_argument("--no-overlays", action="store_true", help="classify without writing overlays")
@@ -314,20 +251,8 @@ def main(argv=None) -> int:
     from asas_torch.archive import run_settings
 
     args.workers, args.threads = run_settings(args.workers, args.threads)
-    n_q = args.queries or (100_000 if args.quick else 1_000_000)
     n_img = args.images
     results: dict = {}
-    if not args.skip_knn:
-        r = bench_knn(n_q, repeats=args.repeats)
-        results["knn"] = r
-        print(f"k-NN k=25, 32-d, {n_q:,} queries x {r['n_library']:,} library (best of {r['repeats']} interleaved runs):")
-        print(f"  ours     {r['ours_qps']:>10,.0f} queries/s")
-        print(f"  sklearn  {r['sklearn_qps']:>10,.0f} queries/s   ours/sklearn = {r['speedup_vs_sklearn']:.2f}x "
-              f"(target >= 1.3x); same predictions {100 * r['agree_sklearn']:.3f}% "
-              f"({100 * r['agree_sklearn_untied_votes']:.3f}% where the vote is not tied)")
-        if r.get("faiss_qps"):
-            print(f"  faiss    {r['faiss_qps']:>10,.0f} queries/s   ours/faiss = {r['speedup_vs_faiss']:.2f}x "
-                  f"(target >= 1.0x); same predictions {100 * r['agree_faiss']:.3f}%")
     if not args.skip_archive:
         with tempfile.TemporaryDirectory() as tmp:
             r = bench_archive(n_img, Path(tmp), args.workers, not args.no_overlays, args.threads,

@@ -55,9 +55,9 @@ class TestKNNSearch:
         with pytest.raises(ValueError, match="queries: descriptors contain NaN or inf"):
             knn_search(torch.tensor([[0.0, float("nan")]]), torch.zeros(3, 2), k=1)
 
-    def test_fused_selection_equals_torch_two_stage(self, monkeypatch):
-        """The compiled second stage (CPU) returns what the torch ops of the
-        same two-stage selection return, on data with many exact ties."""
+    def test_fused_selection_equals_torch_topk(self, monkeypatch):
+        """The compiled tiled selection (CPU) returns what the torch
+        definition (product + topk) returns, on data with many exact ties."""
         import asas_torch.classify.knn as knn_module
 
         g = torch.Generator().manual_seed(5)
@@ -71,54 +71,160 @@ class TestKNNSearch:
         # distances agree, and every returned index is at its distance.
         sq = ((lib[fused[1]] - q[:, None]) ** 2).sum(2).sqrt()
         assert torch.allclose(sq, fused[0], atol=1e-5)
+        # The fused path breaks ties by the lower library row: a stable
+        # sort of the exact distances gives the same indices.
+        ref = ((q[:, None].double() - lib[None].double()) ** 2).sum(2).sort(dim=1, stable=True)[1][:, :25]
+        assert torch.equal(fused[1], ref)
 
 
-class TestSmallestKGrouped:
-    """The compiled k-smallest selection against torch.topk."""
+def _brute64(q, lib, k):
+    """Independent reference: every distance in float64, stable sort."""
+    d = ((q.double()[:, None] - lib.double()[None]) ** 2).sum(2)
+    s, i = d.sort(dim=1, stable=True)
+    return s[:, :k].sqrt(), i[:, :k]
 
-    @pytest.mark.parametrize("n_groups,m,k", [(50, 8, 25), (25, 4, 25), (40, 1, 3), (7, 30, 1)])
-    def test_equals_topk(self, n_groups, m, k):
-        from asas_torch.kernels import smallest_k_grouped
 
-        g = torch.Generator().manual_seed(n_groups * m + k)
-        d = torch.randn(90, n_groups * m, generator=g)
+class TestTiledSearch:
+    """The CPU path over several library tiles against a float64 brute force."""
+
+    def test_many_tiles_equal_float64_brute_force(self):
+        g = torch.Generator().manual_seed(3)
+        lib = torch.randn(25_000, 32, generator=g)  # three tiles of 8,448 rows
+        q = torch.randn(150, 32, generator=g)
+        d, i = knn_search(q, lib, 25)
+        rd, ri = _brute64(q, lib, 25)
+        # Same neighbours up to float32 near-ties: where indices differ the
+        # float64 distances agree to float32 rounding.
+        assert (i == ri).float().mean() > 0.999
+        np.testing.assert_allclose(d.numpy(), rd.numpy(), rtol=1e-5, atol=1e-5)
+
+    def test_library_in_worst_order(self):
+        """A library sorted from far to near (every new row would enter the
+        running k smallest) and one with the nearest rows last."""
+        g = torch.Generator().manual_seed(4)
+        lib = torch.randn(12_000, 8, generator=g)
+        q = torch.zeros(1, 8)
+        far_first = lib[(lib * lib).sum(1).argsort(descending=True)]
+        for library in (far_first, far_first.flip(0)):
+            d, i = knn_search(q, library, 25, exact=False)
+            assert torch.equal(i, _brute64(q, library, 25)[1])
+
+    def test_more_neighbours_than_groups_take_the_torch_path(self):
+        g = torch.Generator().manual_seed(8)
+        lib = torch.randn(5000, 6, generator=g)  # one tile of 256 groups; k = 300 > 256
+        q = torch.randn(40, 6, generator=g)
+        d, i = knn_search(q, lib, 300)
+        rd, ri = _brute64(q, lib, 300)
+        assert (i == ri).float().mean() > 0.999
+        np.testing.assert_allclose(d.numpy(), rd.numpy(), rtol=1e-5, atol=1e-5)
+
+    def test_tile_size_does_not_change_the_result(self, monkeypatch):
+        import asas_torch.classify.knn as knn_module
+        import asas_torch.classify.knn_tiles as knn_tiles
+
+        g = torch.Generator().manual_seed(6)
+        lib = torch.randint(0, 3, (6000, 5), generator=g).float()  # ties: the lower row must win
+        q = torch.randint(0, 3, (200, 5), generator=g).float()
+        one = knn_search(q, lib, 25, exact=False)
+        monkeypatch.setattr(knn_tiles, "_TILE_ROWS", 1000)
+        monkeypatch.setattr(knn_tiles, "_TILE_GROUPS", 40)
+        six = knn_search(q, lib, 25, exact=False)
+        assert knn_module.PreparedLibrary(lib).tiles.shape[0] == 6
+        assert torch.equal(one[1], six[1]) and torch.equal(one[0], six[0])
+        assert torch.equal(one[1], _brute64(q, lib, 25)[1])
+
+    def test_concurrent_searches_restore_the_thread_count(self):
+        """Searches lend torch's threads to their own workers; searches from
+        several threads at once give the same results and leave the count
+        as it was."""
+        import threading
+
+        g = torch.Generator().manual_seed(9)
+        lib, q = torch.randn(6000, 8, generator=g), torch.randn(700, 8, generator=g)
+        ref = knn_search(q, lib, 10, exact=False)[1]
+        before = torch.get_num_threads()
+        out = [None] * 4
+
+        def run(j):
+            out[j] = knn_search(q, lib, 10, exact=False)[1]
+
+        threads = [threading.Thread(target=run, args=(j,)) for j in range(4)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert torch.get_num_threads() == before
+        assert all(torch.equal(o, ref) for o in out)
+
+    def test_float64_is_searched_in_float64(self):
+        """Rows 1e-3 apart far from the origin: float32's expanded form
+        cannot tell them apart, float64 can."""
+        g = torch.Generator().manual_seed(7)
+        lib = 100 + 1e-3 * torch.randn(2000, 4, generator=g, dtype=torch.float64)
+        q = 100 + 1e-3 * torch.randn(50, 4, generator=g, dtype=torch.float64)
+        d, i = knn_search(q, lib, 5)
+        rd, ri = _brute64(q, lib, 5)
+        assert d.dtype == torch.float64 and torch.equal(i, ri)
+        np.testing.assert_allclose(d.numpy(), rd.numpy(), rtol=1e-6)
+        _, i32 = knn_search(q.float(), lib.float(), 5)
+        assert not torch.equal(i32, ri)  # the reason float64 is kept
+        clf = KNNClassifier(5).fit(lib.numpy(), np.arange(2000) % 3)
+        assert clf.X_.dtype == torch.float64
+        assert np.array_equal(clf.kneighbors(q.numpy(), return_distance=False), ri.numpy())
+
+
+class TestSmallestKUpdate:
+    """The compiled running k smallest against a stable sort."""
+
+    @staticmethod
+    def _run(d, n_groups, k, tile_width):
+        from asas_torch.kernels import smallest_k_update
+
+        vals = torch.full((d.shape[0], k), float("inf"), dtype=d.dtype)
+        idx = torch.full((d.shape[0], k), -1, dtype=torch.int64)
+        for c0 in range(0, d.shape[1], tile_width):
+            smallest_k_update(d[:, c0 : c0 + tile_width].contiguous(), c0, n_groups, vals, idx)
+        return vals, idx
+
+    @pytest.mark.parametrize("n_groups,tile,k,dtype", [(50, 400, 25, torch.float32), (25, 100, 25, torch.float32),
+                                                       (40, 40, 3, torch.float64), (7, 210, 1, torch.float32)])
+    def test_equals_stable_sort(self, n_groups, tile, k, dtype):
+        g = torch.Generator().manual_seed(n_groups * tile + k)
+        d = torch.randn(90, 3 * tile, generator=g, dtype=dtype)
         d[:, -3:] = float("inf")  # padding columns
-        vals, idx = smallest_k_grouped(d, d.view(90, m, n_groups).amin(1), k)
-        ref_v, ref_i = d.topk(k, dim=1, largest=False, sorted=True)
-        assert torch.equal(vals, ref_v) and torch.equal(idx, ref_i)
+        vals, idx = self._run(d, n_groups, k, tile)
+        ref_v, ref_i = d.sort(dim=1, stable=True)
+        assert torch.equal(vals, ref_v[:, :k]) and torch.equal(idx, ref_i[:, :k])
 
     def test_ties_go_to_the_lower_column(self):
-        from asas_torch.kernels import smallest_k_grouped
-
         g = torch.Generator().manual_seed(1)
-        d = torch.randint(0, 5, (60, 200), generator=g).float()
-        vals, idx = smallest_k_grouped(d, d.view(60, 10, 20).amin(1), 12)
-        # Stable sort by value: equal values keep their column order.
+        d = torch.randint(0, 5, (60, 400), generator=g).float()
+        vals, idx = self._run(d, 20, 12, 200)
         ref_v, ref_i = d.sort(dim=1, stable=True)
         assert torch.equal(vals, ref_v[:, :12]) and torch.equal(idx, ref_i[:, :12])
 
     def test_serial_equals_parallel(self):
-        from asas_torch.kernels import smallest_k_grouped
-
-        d = torch.rand(100, 600, generator=torch.Generator().manual_seed(2))
-        gm = d.view(100, 20, 30).amin(1)
+        d = torch.rand(100, 1200, generator=torch.Generator().manual_seed(2))
         threads = torch.get_num_threads()
         try:
             torch.set_num_threads(1)
-            one = smallest_k_grouped(d, gm, 25)
+            one = self._run(d, 30, 25, 600)
             torch.set_num_threads(2)
-            two = smallest_k_grouped(d, gm, 25)
+            two = self._run(d, 30, 25, 600)
         finally:
             torch.set_num_threads(threads)
         assert torch.equal(one[0], two[0]) and torch.equal(one[1], two[1])
 
     def test_bad_shapes_are_refused(self):
-        from asas_torch.kernels import smallest_k_grouped
+        from asas_torch.kernels import smallest_k_update
 
+        v, i = torch.zeros(4, 2), torch.zeros(4, 2, dtype=torch.int64)
         with pytest.raises(ValueError, match="do not fit"):
-            smallest_k_grouped(torch.rand(4, 10), torch.rand(4, 3), 2)
+            smallest_k_update(torch.rand(4, 10), 0, 3, v, i)  # 10 columns, 3 groups
         with pytest.raises(ValueError, match="do not fit"):
-            smallest_k_grouped(torch.rand(4, 10), torch.rand(4, 5), 6)
+            smallest_k_update(torch.rand(4, 10), 0, 5, torch.zeros(4, 6), torch.zeros(4, 6, dtype=torch.int64))
+        with pytest.raises(ValueError, match="do not fit"):
+            smallest_k_update(torch.rand(4, 10, dtype=torch.float64), 0, 5, v, i)
 
 
 class TestVote:
@@ -251,3 +357,61 @@ def test_svm_separates_blobs():
     assert (proba.argmax(1) == pred.numpy()).mean() > 0.95
     with pytest.raises(ValueError, match="svm kernel"):
         SVMClassifier(kernel="tree").fit(X, y)
+
+
+class TestKNNScikitLearnContract:
+    """KNNClassifier is a BaseEstimator / ClassifierMixin: clone, get_params /
+    set_params, cross_val_score and GridSearchCV work and give what a loop
+    over the same folds gives."""
+
+    @staticmethod
+    def _data(seed=0):
+        rng = np.random.default_rng(seed)
+        y = np.repeat(np.arange(3), 40)
+        X = rng.normal(size=(120, 5)) + 0.9 * y[:, None]
+        flip = rng.random(120) < 0.15  # label noise, so k matters
+        return X.astype(np.float32), np.where(flip, (y + 1) % 3, y)
+
+    def test_params_and_clone(self):
+        from sklearn.base import BaseEstimator, clone, is_classifier
+
+        clf = KNNClassifier(k=7, chunk_size=33, proba_weights="distance")
+        assert isinstance(clf, BaseEstimator) and is_classifier(clf)
+        assert clf.get_params() == {"k": 7, "chunk_size": 33, "proba_weights": "distance"}
+        X, y = self._data()
+        fitted = clf.fit(X, y)
+        twin = clone(fitted)
+        assert twin.get_params() == clf.get_params() and not hasattr(twin, "X_")
+        assert twin.set_params(k=3) is twin and twin.k == 3 and clf.k == 7
+        # Parameters are stored verbatim and checked in fit.
+        bad = KNNClassifier(k=0)
+        assert bad.k == 0
+        with pytest.raises(ValueError, match="k: must be a positive integer, got 0"):
+            bad.fit(X, y)
+        with pytest.raises(ValueError, match="proba_weights: 'cosine' is not one of uniform, distance"):
+            KNNClassifier(proba_weights="cosine").fit(X, y)
+
+    def test_cross_val_score_matches_a_manual_loop(self):
+        from sklearn.model_selection import StratifiedKFold, cross_val_score
+
+        X, y = self._data(1)
+        cv = StratifiedKFold(4, shuffle=True, random_state=0)
+        scores = cross_val_score(KNNClassifier(k=5), X, y, cv=cv)
+        manual = [float((KNNClassifier(k=5).fit(X[tr], y[tr]).predict(X[te]) == y[te]).mean())
+                  for tr, te in cv.split(X, y)]
+        np.testing.assert_allclose(scores, manual)
+        assert 0.5 < scores.mean() < 1.0
+
+    def test_grid_search_over_k_matches_a_manual_loop(self):
+        from sklearn.model_selection import GridSearchCV, StratifiedKFold
+
+        X, y = self._data(2)
+        cv = StratifiedKFold(3, shuffle=True, random_state=1)
+        ks = [1, 5, 15]
+        gs = GridSearchCV(KNNClassifier(), {"k": ks}, cv=cv).fit(X, y)
+        mean = {k: np.mean([(KNNClassifier(k=k).fit(X[tr], y[tr]).predict(X[te]) == y[te]).mean()
+                            for tr, te in cv.split(X, y)]) for k in ks}
+        np.testing.assert_allclose(gs.cv_results_["mean_test_score"], [mean[k] for k in ks])
+        assert gs.best_params_ == {"k": max(ks, key=lambda k: (mean[k], -ks.index(k)))}
+        assert mean[15] > mean[1]  # the label noise makes k = 1 the worst
+        assert np.array_equal(gs.predict(X), KNNClassifier(k=gs.best_params_["k"]).fit(X, y).predict(X))

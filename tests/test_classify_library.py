@@ -99,3 +99,60 @@ def test_fixed_thresholding_in_classifier():
     assert clf.predict(torch.tensor([[0.05], [0.05]]), torch.tensor([0.4, 0.6]))[0].tolist() == [2, 1]
     none = TerrainClassifier(lib, k=1, intensity_thresholding="none")
     assert none.predict(torch.tensor([[0.05]]))[0].tolist() == [2]
+
+
+def test_fifo_steady_state_equals_a_reference_fifo():
+    """Many adds of random sizes and classes into a full library (some
+    batches overfill a class on their own): each class always holds exactly
+    its newest ``capacity`` cells, with their own intensities and groups,
+    and the rows stay in insertion order (newest last)."""
+    from collections import deque
+
+    rng = torch.Generator().manual_seed(3)
+    cap = 5
+    lib = TerrainLibrary(torch.zeros(0, 3), torch.zeros(0, dtype=torch.long), torch.zeros(0), CLASSES, capacity=cap)
+    ref = {c: deque(maxlen=cap) for c in range(3)}
+    next_id = 0
+    for step in range(60):
+        b = int(torch.randint(1, 9, (1,), generator=rng))
+        y = torch.randint(0, 3, (b,), generator=rng)
+        ids = torch.arange(next_id, next_id + b, dtype=torch.float32)
+        next_id += b
+        d = torch.stack([ids, ids * 2, -ids], 1)  # the cell's id in every column
+        lib.add(d, y, ids / 1000, groups=ids.long() % 4)
+        for c, i in zip(y.tolist(), ids.tolist()):
+            ref[c].append(i)
+        for c in range(3):
+            mine = lib.labels == c
+            held = lib.descriptors[mine]
+            assert sorted(held[:, 0].tolist()) == sorted(ref[c]), (step, c)
+            assert torch.equal(held[:, 1], held[:, 0] * 2) and torch.equal(held[:, 2], -held[:, 0])
+            assert torch.allclose(lib.intensities[mine], held[:, 0] / 1000)
+            assert torch.equal(lib.groups[mine], held[:, 0].long() % 4)
+            assert torch.equal(lib.order[mine], held[:, 0].long())  # ids are the insertion order
+        assert bool((lib.order[1:] > lib.order[:-1]).all())
+    assert len(lib) == 3 * cap
+
+
+def test_fifo_with_rows_out_of_insertion_order():
+    """A library whose rows are not in insertion order (order set by hand)
+    still evicts each class's oldest (the general path)."""
+    d = torch.arange(6, dtype=torch.float32).unsqueeze(1)
+    lib = TerrainLibrary(d, torch.tensor([0, 0, 0, 1, 1, 1]), torch.zeros(6), ["a", "b"], capacity=3)
+    lib.order = torch.tensor([5, 1, 3, 0, 4, 2])  # class a oldest: row 1; class b oldest: row 3
+    lib._next = 6
+    lib.add(torch.tensor([[10.0], [11.0]]), [0, 1], [0.0, 0.0])
+    assert sorted(lib.descriptors[lib.labels == 0][:, 0].tolist()) == [0.0, 2.0, 10.0]
+    assert sorted(lib.descriptors[lib.labels == 1][:, 0].tolist()) == [4.0, 5.0, 11.0]
+
+
+def test_classifier_fitted_before_an_add_is_unchanged():
+    from asas_torch.classify.knn import KNNClassifier
+
+    lib = _lib(capacity=10)  # 10 cells per class: full
+    clf = KNNClassifier(3).fit(lib.descriptors, lib.labels, 3)
+    q = torch.randn(20, 32, generator=torch.Generator().manual_seed(4))
+    before = clf.kneighbors(q)
+    lib.add(torch.randn(6, 32), torch.tensor([0, 1, 2, 0, 1, 2]), torch.rand(6))  # evicts 6 rows
+    after = clf.kneighbors(q)
+    assert torch.equal(before[0], after[0]) and torch.equal(before[1], after[1])

@@ -1,44 +1,50 @@
 """Nearest-neighbour search and k-NN terrain classification (thesis 3.3).
 
-The library is a ``(N, D)`` tensor; queries are streamed in chunks of
-``chunk_size`` rows so memory stays ``O(chunk_size * N)`` whatever the number
-of queries. Per chunk, squared Euclidean distances come from one matrix
-product (``|l|^2 - 2 q.l``, with the library's squared norms as an extra row
-and the queries' trailing 1; the query norm is constant per row and cannot
-change the ranking, so it is added back only for the ``k`` winners).
+The library is a ``(N, D)`` tensor; queries are streamed in blocks so memory
+stays bounded whatever the number of queries. Squared Euclidean distances
+come from one matrix product (``|l|^2 - 2 q.l``: the library, transposed and
+times -2, gets its squared norms as an extra row and the queries a trailing
+1; the query norm is constant per row and cannot change the ranking, so it
+is added back only for the ``k`` winners).
 
-The selection of the ``k`` smallest of ``N`` distances is the real cost (the
-distance product with ``D = 32`` is cheap). A plain ``topk`` over ``N``
-columns is replaced by an exact two-stage selection: the columns are split into
-``G >= k`` strided groups, the minimum of each group is taken (a vectorised
-elementwise ``min`` over contiguous rows), and the ``k`` groups with the
-smallest minima are the only ones that can hold any of the ``k`` nearest
-neighbours (an element smaller than the k-th smallest group minimum lies in a
-group whose minimum is smaller still). ``topk`` then runs over those ``k``
-groups only. On the CPU the second stage is one compiled pass per row
-(:func:`~asas_torch.kernels.smallest_k_grouped`: the bound
-by quickselect over the group minima, then only the groups under it), over
-blocks of at most 512 queries so that a block's distances stay in cache.
-With ``exact=True`` the winners' distances are recomputed
-directly (``|q - l|^2`` on ``k`` rows) and re-sorted, so the returned order
-does not suffer from the cancellation of the expanded form.
+On the CPU (:func:`~asas_torch.kernels.smallest_k_update`) the library is cut
+into tiles of at most 5,120 rows, stored once in the product's layout
+(:class:`PreparedLibrary`). A block of 64 queries times one tile is a
+distance tile of 1.3 MB that stays in the core's cache; the compiled kernel
+merges it into each query's running ``k`` smallest before the next tile is
+computed, so no ``(queries, N)`` block goes through memory (at 100,000
+library rows that block was the whole cost). Per query and tile: the minima
+of ``G = 256`` strided column groups, then only the groups whose minimum is
+under the running ``k``-th smallest (on the first tile: a bound with at
+least ``k`` group minima under it) are examined. The selection is exact;
+among equal distances the lower library row comes first.
+
+Elsewhere (CUDA, or inputs tracked by autograd) the same product is followed
+by ``topk`` over the block: the torch definition, any device.
+
+With ``exact=True`` the winners' distances are recomputed directly
+(``|q - l|^2`` on ``k`` rows) and re-sorted, so the returned order does not
+suffer from the cancellation of the expanded form. float64 inputs are
+searched in float64, float32 in float32; everything stays on the library's
+device.
 """
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import numpy as np
 import torch
+from sklearn.base import BaseEstimator, ClassifierMixin
 
 from asas_torch.kernels import fused_cpu
 
-__all__ = ["knn_search", "vote", "KNNClassifier", "loo_neighbors"]
+from .knn_tiles import PreparedLibrary, tiled_search
 
-#: Query rows per distance block on the fused CPU path: 512 x 10,000
-#: distances (20 MB) measured fastest on two cores, against 256 and 1,024.
-_FUSED_ROWS = 512
+__all__ = ["knn_search", "vote", "KNNClassifier", "loo_neighbors", "PreparedLibrary"]
+
+#: Libraries under this many rows per neighbour take one plain ``topk``.
+_MIN_ROWS_PER_K = 16
 
 
 def _as_tensor(x: Any, name: str, dtype=torch.float32) -> torch.Tensor:
@@ -50,6 +56,12 @@ def _as_tensor(x: Any, name: str, dtype=torch.float32) -> torch.Tensor:
         raise ValueError(f"{name}: cannot convert {type(x).__name__} to a tensor: {exc}") from None
 
 
+def _as_float(x: Any, name: str) -> torch.Tensor:
+    """A float tensor: float64 stays float64, anything else becomes float32."""
+    is64 = (x.dtype == torch.float64) if isinstance(x, torch.Tensor) else (np.asarray(x).dtype == np.float64)
+    return _as_tensor(x, name, torch.float64 if is64 else torch.float32)
+
+
 def _check_2d(x: torch.Tensor, name: str, dim: int | None = None) -> None:
     if x.ndim != 2:
         raise ValueError(f"{name}: expected a (N, D) matrix, got shape {tuple(x.shape)}")
@@ -57,23 +69,9 @@ def _check_2d(x: torch.Tensor, name: str, dim: int | None = None) -> None:
         raise ValueError(f"{name}: expected {dim} columns (the library's descriptor length), got {x.shape[1]}")
 
 
-def _group_layout(n: int, k: int) -> tuple[int, int] | None:
-    """(groups G, group size m) for the two-stage selection, or None when a
-    plain topk is as cheap (small libraries)."""
-    if n < 16 * k:
-        return None
-    # Work after the min pass is ~G (topk over groups) + k*m (topk over the
-    # candidates); G*m >= n, so m ~ sqrt(n / k) balances the two.
-    m = max(2, int(round(math.sqrt(n / k))))
-    g = math.ceil(n / m)
-    if g < k:
-        return None
-    return g, m
-
-
 def knn_search(
     queries: torch.Tensor,
-    library: torch.Tensor,
+    library: torch.Tensor | PreparedLibrary,
     k: int,
     chunk_size: int = 4096,
     library_sq_norms: torch.Tensor | None = None,
@@ -82,18 +80,21 @@ def knn_search(
     """The ``k`` nearest library rows of every query row (Euclidean).
 
     Args:
-        queries: ``(M, D)`` float tensor.
-        library: ``(N, D)`` float tensor, ``N >= k``.
+        queries: ``(M, D)`` float tensor (moved to the library's device).
+        library: ``(N, D)`` float tensor, ``N >= k``, or a
+            :class:`PreparedLibrary` of one.
         k: neighbours per query.
-        chunk_size: query rows per distance block (memory ~ chunk_size * N floats).
+        chunk_size: query rows per distance block on the torch path (memory
+            ~ chunk_size * N values; the CPU path uses blocks of at most 64).
         library_sq_norms: optional precomputed ``(N,)`` squared row norms.
         exact: recompute the winners' distances directly and re-sort them
             (True); False keeps the expanded-form distances and order, which
             is all a vote needs.
 
     Returns:
-        ``(distances, indices)``, both ``(M, k)``, sorted nearest first;
-        distances are Euclidean (not squared).
+        ``(distances, indices)``, both ``(M, k)`` on the library's device,
+        sorted nearest first; distances are Euclidean (not squared), float64
+        when the library or the queries are, else float32.
 
     Example:
         >>> lib = torch.tensor([[0.0], [1.0], [3.0]])
@@ -101,11 +102,17 @@ def knn_search(
         >>> i.tolist()
         [[1, 0]]
     """
-    queries = _as_tensor(queries, "queries")
-    library = _as_tensor(library, "library")
-    _check_2d(library, "library")
-    _check_2d(queries, "queries", library.shape[1])
-    n = library.shape[0]
+    if not isinstance(library, PreparedLibrary):
+        lib_t = _as_float(library, "library")
+        _check_2d(lib_t, "library")
+        q_t = _as_float(queries, "queries")
+        if q_t.dtype == torch.float64:
+            lib_t = lib_t.to(torch.float64)
+        library = PreparedLibrary(lib_t, library_sq_norms)
+    lib = library.library
+    queries = _as_tensor(queries, "queries", lib.dtype).to(lib.device)
+    _check_2d(queries, "queries", lib.shape[1])
+    n = lib.shape[0]
     if not 1 <= k <= n:
         raise ValueError(f"k: must be between 1 and the library size {n}, got {k}")
     if chunk_size < 1:
@@ -113,55 +120,34 @@ def knn_search(
     if queries.numel() and not torch.isfinite(queries).all():
         raise ValueError("queries: descriptors contain NaN or inf")
     m_rows = queries.shape[0]
-    out_d = torch.empty(m_rows, k, dtype=torch.float32)
-    out_i = torch.empty(m_rows, k, dtype=torch.int64)
+    out_d = torch.empty(m_rows, k, dtype=lib.dtype, device=lib.device)
+    out_i = torch.empty(m_rows, k, dtype=torch.int64, device=lib.device)
     if m_rows == 0:
         return out_d, out_i
-    sq = library_sq_norms if library_sq_norms is not None else (library * library).sum(1)
-    layout = _group_layout(n, k)
-    if layout is None:
-        width = n
-    else:
-        g, m = layout
-        width = g * m
-        offsets = torch.arange(m, dtype=torch.int64) * g  # column j of group gi is gi + j*G
-    # One product gives |l|^2 - 2 q.l: queries get a trailing 1, the library
-    # (transposed, times -2) a trailing row of squared norms. Padded columns
-    # (up to G*m) get +inf there and are never picked.
-    dim = library.shape[1]
-    lib_aug = torch.zeros(dim + 1, width, dtype=torch.float32)
-    lib_aug[:dim, :n] = library.T * -2.0
-    lib_aug[dim, :] = float("inf")
-    lib_aug[dim, :n] = sq
-    fused = layout is not None and fused_cpu(queries) and fused_cpu(library)
-    if fused:  # imported here: Numba costs 0.3 s and 100 MB to load, so only when used
-        from asas_torch.kernels import smallest_k_grouped
-    rows = min(chunk_size, m_rows, _FUSED_ROWS) if fused else min(chunk_size, m_rows)
-    buf = torch.empty(rows, width, dtype=torch.float32)
-    q_aug = torch.ones(rows, dim + 1, dtype=torch.float32)
+    fused = n >= _MIN_ROWS_PER_K * k and k <= library.n_groups and fused_cpu(queries) and fused_cpu(lib)
+    rows = min(chunk_size, m_rows)
+    dim = lib.shape[1]
     with torch.no_grad():
+        if fused:
+            # The running k smallest (expanded form) straight into the output.
+            tiled_search(queries, library, out_d, out_i)
+        else:
+            flat = library.flat
+            q_aug = torch.ones(rows, dim + 1, dtype=lib.dtype, device=lib.device)
+            buf = torch.empty(rows, flat.shape[1], dtype=lib.dtype, device=lib.device)
         for start in range(0, m_rows, rows):
             q = queries[start : start + rows]
             b = q.shape[0]
-            d = buf[:b]
-            qa = q_aug[:b]
-            qa[:, :dim] = q
-            torch.mm(qa, lib_aug, out=d)
-            if layout is None:
-                part, idx = d.topk(k, dim=1, largest=False, sorted=True)
-            elif fused:
-                part, idx = smallest_k_grouped(d, d.view(b, m, g).amin(dim=1), k)
+            if fused:
+                part, idx = out_d[start : start + b], out_i[start : start + b]
             else:
-                # (b, m, G): the strided groups are the columns of each row block.
-                group_min = d.view(b, m, g).amin(dim=1)
-                _, gsel = group_min.topk(k, dim=1, largest=False, sorted=False)  # (b, k)
-                cand = (gsel.unsqueeze(2) + offsets.view(1, 1, m)).view(b, k * m)
-                part, pos = d.gather(1, cand).topk(k, dim=1, largest=False, sorted=True)
-                idx = cand.gather(1, pos)
+                q_aug[:b, :dim] = q
+                torch.mm(q_aug[:b], flat, out=buf[:b])
+                part, idx = buf[:b].topk(k, dim=1, largest=False, sorted=True)
             if exact:
                 # Exact distances of the winners, re-sorted: the expanded form
                 # loses digits to cancellation when |q| and |l| are large.
-                diff = library[idx] - q.unsqueeze(1)
+                diff = lib[idx] - q.unsqueeze(1)
                 sqd = (diff * diff).sum(2)
                 sqd, order = sqd.sort(dim=1, stable=True)
                 idx = idx.gather(1, order)
@@ -188,23 +174,27 @@ def vote(neighbor_labels: torch.Tensor, n_classes: int) -> tuple[torch.Tensor, t
         [1]
     """
     m, k = neighbor_labels.shape
-    onehot = torch.nn.functional.one_hot(neighbor_labels, n_classes)  # (M, k, C)
-    counts = onehot.sum(1)
+    counts = torch.zeros(m, n_classes, dtype=torch.int64, device=neighbor_labels.device)
+    counts.scatter_add_(1, neighbor_labels, torch.ones_like(neighbor_labels))
     # k - first position of the class among the neighbours (0 when absent).
-    closeness = (onehot * torch.arange(k, 0, -1).view(1, k, 1)).amax(1)
+    rank = torch.arange(k, 0, -1, device=neighbor_labels.device).expand(m, k)
+    closeness = torch.zeros_like(counts).scatter_reduce_(1, neighbor_labels, rank, reduce="amax")
     score = counts * (k + 1) + closeness
     return score.argmax(1), counts.to(torch.float32) / k
 
 
 def _like_input(x: torch.Tensor, ref: Any) -> Any:
-    return x if isinstance(ref, torch.Tensor) else x.numpy()
+    return x if isinstance(ref, torch.Tensor) else x.cpu().numpy()
 
 
-class KNNClassifier:
-    """k-nearest-neighbour classifier (scikit-learn estimator style).
+class KNNClassifier(ClassifierMixin, BaseEstimator):
+    """k-nearest-neighbour classifier (a scikit-learn estimator).
 
     Euclidean distance, majority vote, ties broken by the nearer neighbours,
     confidence = vote share. ``k = 1`` is the thesis's NN classifier.
+    ``__init__`` stores its arguments unchanged (``clone``, ``get_params``,
+    ``GridSearchCV`` and ``cross_val_score`` work on it); they are checked
+    in :meth:`fit`.
 
     Args:
         k: neighbours (thesis: 25). Clipped to the library size at predict time.
@@ -215,6 +205,16 @@ class KNNClassifier:
             distance), the input of calibration
             (:mod:`asas_torch.classify.calibration`). ``predict`` is the
             majority vote either way.
+
+    Attributes (learned in :meth:`fit`):
+        X_: ``(N, D)`` the library (float64 if given so, else float32), on
+            the device ``X`` was on; ``y_``: ``(N,)`` int64 labels there.
+        n_classes_, classes_: the number of classes and ``arange(n_classes_)``.
+        sq_norms_: ``(N,)`` squared row norms; ``prepared_``: the library in
+            the layout of the distance product (:class:`PreparedLibrary`).
+
+    Predictions come back as tensors on the library's device for tensor
+    input, as numpy arrays for anything else.
 
     Example:
         >>> clf = KNNClassifier(k=1).fit(torch.tensor([[0.0], [1.0]]), torch.tensor([0, 1]))
@@ -235,11 +235,15 @@ class KNNClassifier:
             y: ``(N,)`` integer class indices in ``[0, n_classes)``.
             n_classes: number of classes (default ``max(y) + 1``).
         """
-        if not isinstance(self.k, int) or self.k < 1:
-            raise ValueError(f"k: must be a positive integer, got {self.k!r}")
-        X_t = _as_tensor(X, "X")
+        for name in ("k", "chunk_size"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+                raise ValueError(f"{name}: must be a positive integer, got {v!r}")
+        if self.proba_weights not in ("uniform", "distance"):
+            raise ValueError(f"proba_weights: {self.proba_weights!r} is not one of uniform, distance")
+        X_t = _as_float(X, "X")
         _check_2d(X_t, "X")
-        y_t = _as_tensor(y, "y", torch.int64).reshape(-1)
+        y_t = _as_tensor(y, "y", torch.int64).reshape(-1).to(X_t.device)
         if y_t.shape[0] != X_t.shape[0]:
             raise ValueError(f"y: {y_t.shape[0]} labels for {X_t.shape[0]} descriptors")
         if X_t.shape[0] == 0:
@@ -249,11 +253,13 @@ class KNNClassifier:
         n_classes = int(y_t.max()) + 1 if n_classes is None else int(n_classes)
         if int(y_t.min()) < 0 or int(y_t.max()) >= n_classes:
             raise ValueError(f"y: labels must lie in [0, {n_classes}), got [{int(y_t.min())}, {int(y_t.max())}]")
-        self.X_ = X_t.contiguous()
-        self.y_ = y_t
+        # Copies: whoever passed X may change it in place afterwards.
+        self.X_ = X_t.clone(memory_format=torch.contiguous_format)
+        self.y_ = y_t.clone()
         self.n_classes_ = n_classes
         self.classes_ = np.arange(n_classes)
         self.sq_norms_ = (self.X_ * self.X_).sum(1)
+        self.prepared_ = PreparedLibrary(self.X_, self.sq_norms_)
         return self
 
     def _k(self, k: int | None) -> int:
@@ -261,18 +267,18 @@ class KNNClassifier:
             raise RuntimeError("KNNClassifier: call fit() before predicting")
         return min(self.k if k is None else k, self.X_.shape[0])
 
+    def _search(self, X: Any, k: int, exact: bool) -> tuple[torch.Tensor, torch.Tensor]:
+        return knn_search(_as_tensor(X, "X", self.X_.dtype), self.prepared_, k, self.chunk_size, exact=exact)
+
     def kneighbors(self, X: Any, n_neighbors: int | None = None, return_distance: bool = True):
         """Distances ``(M, k)`` and indices ``(M, k)`` of the nearest library rows."""
-        k = self._k(n_neighbors)
-        d, i = knn_search(_as_tensor(X, "X"), self.X_, k, self.chunk_size, self.sq_norms_)
+        d, i = self._search(X, self._k(n_neighbors), exact=True)
         if return_distance:
             return _like_input(d, X), _like_input(i, X)
         return _like_input(i, X)
 
     def _neighbor_labels(self, X: Any) -> torch.Tensor:
-        k = self._k(None)
-        _, idx = knn_search(_as_tensor(X, "X"), self.X_, k, self.chunk_size, self.sq_norms_, exact=False)
-        return self.y_[idx]
+        return self.y_[self._search(X, self._k(None), exact=False)[1]]
 
     def predict_with_confidence(self, X: Any):
         """``(labels (M,), confidence (M,))``; confidence is the winner's vote share."""
@@ -287,8 +293,7 @@ class KNNClassifier:
             return _like_input(vote(self._neighbor_labels(X), self.n_classes_)[1], X)
         if self.proba_weights != "distance":
             raise ValueError(f"proba_weights: {self.proba_weights!r} is not one of uniform, distance")
-        k = self._k(None)
-        d, idx = knn_search(_as_tensor(X, "X"), self.X_, k, self.chunk_size, self.sq_norms_)
+        d, idx = self._search(X, self._k(None), exact=True)
         eps = 1e-3 * d[:, -1:].clamp_min(1e-12)
         w = 1.0 / (d + eps)
         onehot = torch.nn.functional.one_hot(self.y_[idx], self.n_classes_).to(w.dtype)
@@ -299,10 +304,14 @@ class KNNClassifier:
         """Class indices ``(M,)``."""
         return self.predict_with_confidence(X)[0]
 
-    def score(self, X: Any, y: Any) -> float:
-        """Mean accuracy (scikit-learn's convention)."""
-        pred = _as_tensor(self.predict(_as_tensor(X, "X")), "pred", torch.int64)
-        return float((pred == _as_tensor(y, "y", torch.int64).reshape(-1)).float().mean())
+    def score(self, X: Any, y: Any, sample_weight: Any = None) -> float:
+        """Mean accuracy (scikit-learn's convention), optionally weighted."""
+        pred = _as_tensor(self.predict(_as_tensor(X, "X", self.X_.dtype)), "pred", torch.int64).cpu()
+        hit = (pred == _as_tensor(y, "y", torch.int64).reshape(-1)).double()
+        if sample_weight is None:
+            return float(hit.mean())
+        w = _as_tensor(sample_weight, "sample_weight", torch.float64).reshape(-1)
+        return float((hit * w).sum() / w.sum())
 
 
 def loo_neighbors(
@@ -324,21 +333,21 @@ def loo_neighbors(
         >>> loo_neighbors(torch.tensor([[0.0], [0.1], [5.0]]), 1)[:, 0].tolist()
         [1, 0, 1]
     """
-    lib = _as_tensor(library, "library")
+    lib = _as_float(library, "library")
     _check_2d(lib, "library")
     n = lib.shape[0]
     kk = min(k, n - 1)
     if kk < 1:
-        return torch.zeros(n, 0, dtype=torch.int64)
+        return torch.zeros(n, 0, dtype=torch.int64, device=lib.device)
     sq = (lib * lib).sum(1)
-    g = None if groups is None else torch.as_tensor(groups, dtype=torch.int64).reshape(-1)
-    out = torch.empty(n, kk, dtype=torch.int64)
+    g = None if groups is None else torch.as_tensor(groups, dtype=torch.int64).reshape(-1).to(lib.device)
+    out = torch.empty(n, kk, dtype=torch.int64, device=lib.device)
     with torch.no_grad():
         for s in range(0, n, chunk_size):
             q = lib[s : s + chunk_size]
             b = q.shape[0]
             d = torch.addmm(sq.unsqueeze(0), q, lib.T, alpha=-2.0)
-            rows = torch.arange(b)
+            rows = torch.arange(b, device=lib.device)
             d[rows, rows + s] = float("inf")
             if g is not None:
                 gq = g[s : s + b]

@@ -9,8 +9,12 @@ class names, and provenance (what data built it).
 
 It doubles as the exteroceptive FIFO library of the thesis's 5.2.1 proposal:
 with a per-class ``capacity``, :meth:`add` appends newly labelled cells and
-evicts the oldest of each class beyond it. Every change bumps
+evicts the oldest of each class beyond it, in one pass over the buffers
+(rows stay in insertion order, newest last). Every change bumps
 :attr:`version`, which classifiers watch to re-learn adaptive IT thresholds.
+
+``library.to(device)`` moves the tensors (an ``nn.Module``'s buffers); added
+cells join them on that device, and :meth:`save` writes CPU copies.
 
 Saved files are checked checkpoints (:mod:`asas_torch.checkpoint_io`):
 ``torch.save`` dicts with ``format = "asas-terrain-library"`` and
@@ -236,31 +240,71 @@ class TerrainLibrary(nn.Module):
         Returns:
             self (its :attr:`version` bumped).
         """
-        d = torch.as_tensor(descriptors).detach().to(torch.float32)
+        dev = self.descriptors.device  # new cells join the library where it lives
+        d = torch.as_tensor(descriptors).detach().to(dev, torch.float32)
         if d.ndim == 1:
             d = d.unsqueeze(0)
         if isinstance(labels, (list, tuple)) and labels and isinstance(labels[0], str):
             labels = [self.class_index(n) for n in labels]
-        y = torch.as_tensor(labels).detach().to(torch.int64).reshape(-1)
-        it = torch.as_tensor(intensities).detach().to(torch.float32).reshape(-1)
+        y = torch.as_tensor(labels).detach().to(dev, torch.int64).reshape(-1)
+        it = torch.as_tensor(intensities).detach().to(dev, torch.float32).reshape(-1)
         self._check(d, y, it, "TerrainLibrary.add")
         if d.shape[0] and d.shape[1] != self.dim and len(self):
             raise ValueError(f"TerrainLibrary.add: descriptors have {d.shape[1]} columns, the library {self.dim}")
-        new_order = torch.arange(self._next, self._next + d.shape[0], dtype=torch.int64)
-        self._next += int(d.shape[0])
-        self.descriptors = torch.cat([self.descriptors, d]) if len(self) else d.contiguous()
-        self.labels = torch.cat([self.labels, y])
-        self.intensities = torch.cat([self.intensities, it])
-        self.order = torch.cat([self.order, new_order])
+        new_order = torch.arange(self._next, self._next + d.shape[0], dtype=torch.int64, device=dev)
         g = torch.full((d.shape[0],), -1, dtype=torch.int64) if groups is None else torch.as_tensor(groups)
-        self.groups = torch.cat([self.groups, g.to(torch.int64).reshape(-1)])
-        if self.capacity:
-            self._evict()
+        g = g.to(dev, torch.int64).reshape(-1)
+        if g.shape[0] != d.shape[0]:
+            raise ValueError(f"TerrainLibrary.add: {g.shape[0]} group ids for {d.shape[0]} descriptors")
+        self._next += int(d.shape[0])
+        if self.capacity and len(self):
+            self._append_evicting(d, y, it, g, new_order)
+        else:
+            self.descriptors = torch.cat([self.descriptors, d]) if len(self) else d.contiguous()
+            self.labels = torch.cat([self.labels, y])
+            self.intensities = torch.cat([self.intensities, it])
+            self.order = torch.cat([self.order, new_order])
+            self.groups = torch.cat([self.groups, g])
+            if self.capacity:
+                self._evict()
         self.version += 1
         return self
 
+    def _fifo_tensors(self) -> tuple:
+        return self.descriptors, self.labels, self.intensities, self.order, self.groups
+
+    def _append_evicting(self, d, y, it, g, new_order) -> None:
+        """Append a batch to a library with a capacity, evicting in the same
+        pass. Rows are in insertion order, so each class's oldest are its
+        first rows, and every buffer is written once: the rows up to the
+        last evicted one without the evicted, the rest as it is (a plain
+        copy), the batch's kept cells."""
+        batch = (d, y, it, new_order, g)
+        if not bool((self.order[1:] > self.order[:-1]).all()):  # not in insertion order: the general way
+            self.descriptors, self.labels, self.intensities, self.order, self.groups = (
+                torch.cat([a, b]) for a, b in zip(self._fifo_tensors(), batch))
+            self._evict()
+            return
+        n_cls = len(self.classes)
+        old_n = torch.bincount(self.labels, minlength=n_cls).tolist()
+        new_n = torch.bincount(y, minlength=n_cls).tolist()
+        surplus = [max(0, old_n[c] + new_n[c] - self.capacity) for c in range(n_cls)]
+        drop_old = [min(surplus[c], old_n[c]) for c in range(n_cls)]
+        keep_new = torch.ones(y.shape[0], dtype=torch.bool, device=y.device)
+        for c in range(n_cls):
+            if surplus[c] > drop_old[c]:  # the batch alone overfills the class: its own first cells go
+                keep_new[(y == c).nonzero().flatten()[: surplus[c] - drop_old[c]]] = False
+        found = [(self.labels == c).nonzero().flatten()[: drop_old[c]] for c in range(n_cls) if drop_old[c]]
+        cut = max([int(f[-1]) + 1 for f in found], default=0)
+        keep_head = torch.ones(cut, dtype=torch.bool, device=y.device)
+        for f in found:
+            keep_head[f] = False
+        self.descriptors, self.labels, self.intensities, self.order, self.groups = (
+            torch.cat([old[:cut][keep_head], old[cut:], add[keep_new]])
+            for old, add in zip(self._fifo_tensors(), batch))
+
     def _evict(self) -> None:
-        keep = torch.ones(len(self), dtype=torch.bool)
+        keep = torch.ones(len(self), dtype=torch.bool, device=self.labels.device)
         for c in range(len(self.classes)):
             idx = (self.labels == c).nonzero().flatten()
             if idx.numel() > self.capacity:
@@ -294,17 +338,18 @@ class TerrainLibrary(nn.Module):
             "format": FORMAT,
             "format_version": FORMAT_VERSION,
             "classes": list(self.classes),
-            "descriptors": self.descriptors,
-            "labels": self.labels,
-            "intensities": self.intensities,
-            "order": self.order,
+            # CPU copies: a file written from a library on a GPU loads anywhere.
+            "descriptors": self.descriptors.cpu(),
+            "labels": self.labels.cpu(),
+            "intensities": self.intensities.cpu(),
+            "order": self.order.cpu(),
             "descriptor_config": self.descriptor_config,
             "descriptor_state": self.descriptor_state,
             "reference_mean": self.reference_mean,
             "provenance": self.provenance,
             "capacity": self.capacity,
             "preprocess_config": self.preprocess_config,
-            "groups": self.groups,
+            "groups": self.groups.cpu(),
         }
         return save_checked(payload, path, what="terrain library")
 

@@ -1,5 +1,10 @@
-"""Fused CPU kernel (Numba) of the k-NN: the k smallest distances of a row,
-from the minima of its strided column groups.
+"""Fused CPU kernel (Numba) of the k-NN: the running ``k`` smallest distances
+of each query row, updated one library tile at a time.
+
+The k-NN computes a tile of distances (``B`` queries x ``T`` library rows,
+small enough to stay in the core's cache) with one matrix product and hands
+it here at once, so every distance is read while it is still in cache and
+no ``(B, N)`` block ever goes through memory.
 """
 
 from __future__ import annotations
@@ -10,121 +15,127 @@ import torch
 
 from ._common import OPTS, run
 
-__all__ = ['smallest_k_grouped']
+__all__ = ['smallest_k_update']
 
 
 @numba.njit(**OPTS)
-def _kth_smallest(a, kk):  # pragma: no cover - compiled
-    # In-place quickselect (Hoare partition, median-of-three pivot): the
-    # kk-th smallest (0-based) of ``a``, no allocation.
-    lo = 0
-    hi = a.shape[0] - 1
-    while lo < hi:
-        mid = (lo + hi) // 2
-        x, y, z = a[lo], a[mid], a[hi]
-        if x > y:
-            x, y = y, x
-        if y > z:
-            y = z
-        if x > y:
-            y = x
-        pivot = y
-        i = lo
-        j = hi
-        while i <= j:
-            while a[i] < pivot:
-                i += 1
-            while a[j] > pivot:
-                j -= 1
-            if i <= j:
-                t = a[i]
-                a[i] = a[j]
-                a[j] = t
-                i += 1
-                j -= 1
-        if kk <= j:
-            hi = j
-        elif kk >= i:
-            lo = i
+def _insert(vals, idx, v, c):  # pragma: no cover - compiled
+    # Into the sorted (vals, idx) of length k, dropping the last; among equal
+    # values the lower column comes first.
+    p = vals.shape[0] - 1
+    while p > 0 and (vals[p - 1] > v or (vals[p - 1] == v and idx[p - 1] > c)):
+        vals[p] = vals[p - 1]
+        idx[p] = idx[p - 1]
+        p -= 1
+    vals[p] = v
+    idx[p] = c
+
+
+@numba.njit(**OPTS)
+def _count_le(a, x):  # pragma: no cover - compiled
+    c = np.int32(0)
+    for j in range(a.shape[0]):
+        c += np.int32(a[j] <= x)
+    return c
+
+
+@numba.njit(**OPTS)
+def _bound(gm, k, half):  # pragma: no cover - compiled
+    # A value with at least k group minima at or below it, close to the k-th
+    # smallest: bisection on the value, each step one vectorised count,
+    # stopping once at most 2k minima lie at or below. (A quickselect's
+    # unpredictable branches cost more than the whole distance scan.)
+    # ``half`` is 0.5 in the tile's dtype: a float literal would make every
+    # comparison double precision.
+    lo = gm[0]
+    hi = gm[0]
+    for g in range(gm.shape[0]):
+        x = gm[g]
+        lo = x if x < lo else lo
+        hi = x if x > hi else hi
+    for _ in range(24):
+        mid = lo + (hi - lo) * half
+        if not (lo < mid < hi):
+            break
+        c = _count_le(gm, mid)
+        if c < k:
+            lo = mid
         else:
-            return a[kk]
-    return a[kk]
+            hi = mid
+            if c <= 2 * k:
+                break
+    return hi
 
 
 @numba.njit(**OPTS)
-def _row_smallest(row, gmin, m, vals, idx, scratch):  # pragma: no cover - compiled
-    # row: (G * m,) distances, column gi + j * G in group gi; gmin: (G,) the
-    # group minima. Writes the k smallest (vals, idx), sorted, ties to the
-    # lower column.
+def _row_update(row, col0, n_groups, vals, idx, gm, half):  # pragma: no cover - compiled
     k = vals.shape[0]
-    n_groups = gmin.shape[0]
+    n = row.shape[0]
+    # Minima of the strided groups (column g + j * G in group g): elementwise
+    # over contiguous runs, so it vectorises.
     for g in range(n_groups):
-        scratch[g] = gmin[g]
-    bound = _kth_smallest(scratch, k - 1)
-    for j in range(k):
-        vals[j] = np.inf
-        idx[j] = -1
+        gm[g] = row[g]
+    for s in range(n_groups, n, n_groups):
+        part = row[s:]
+        for g in range(n_groups):
+            x = part[g]
+            gm[g] = x if x < gm[g] else gm[g]
+    bound = vals[k - 1]
+    if bound == np.inf:  # first tile: k minima at or below the bound exist
+        bound = _bound(gm, k, half)
     for g in range(n_groups):
-        if gmin[g] <= bound:
-            for j in range(m):
-                c = g + j * n_groups
-                v = row[c]
+        if gm[g] <= bound:
+            for s in range(g, n, n_groups):
+                v = row[s]
+                c = col0 + s
                 last = vals[k - 1]
                 if v <= bound and (v < last or (v == last and c < idx[k - 1])):
-                    p = k - 1
-                    while p > 0 and (vals[p - 1] > v or (vals[p - 1] == v and idx[p - 1] > c)):
-                        vals[p] = vals[p - 1]
-                        idx[p] = idx[p - 1]
-                        p -= 1
-                    vals[p] = v
-                    idx[p] = c
+                    _insert(vals, idx, v, c)
+            bound = min(bound, vals[k - 1])
 
 
 @numba.njit(**OPTS)
-def _smallest_serial(d, gmin, m, vals, idx):  # pragma: no cover - compiled
-    scratch = np.empty(gmin.shape[1], d.dtype)
-    for i in range(d.shape[0]):
-        _row_smallest(d[i], gmin[i], m, vals[i], idx[i], scratch)
+def _update_serial(tile, col0, n_groups, vals, idx, half):  # pragma: no cover - compiled
+    gm = np.empty(n_groups, tile.dtype)
+    for i in range(tile.shape[0]):
+        _row_update(tile[i], col0, n_groups, vals[i], idx[i], gm, half)
 
 
 @numba.njit(parallel=True, **OPTS)
-def _smallest_parallel(d, gmin, m, vals, idx):  # pragma: no cover - compiled
-    for i in numba.prange(d.shape[0]):
-        scratch = np.empty(gmin.shape[1], d.dtype)
-        _row_smallest(d[i], gmin[i], m, vals[i], idx[i], scratch)
+def _update_parallel(tile, col0, n_groups, vals, idx, half):  # pragma: no cover - compiled
+    for i in numba.prange(tile.shape[0]):
+        gm = np.empty(n_groups, tile.dtype)
+        _row_update(tile[i], col0, n_groups, vals[i], idx[i], gm, half)
 
 
-def smallest_k_grouped(d: torch.Tensor, group_min: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """The ``k`` smallest entries of each row of ``d``, sorted, given the
-    minima of its strided column groups.
+def smallest_k_update(tile: torch.Tensor, col0: int, n_groups: int, vals: torch.Tensor, idx: torch.Tensor) -> None:
+    """Merge a tile of distances into each row's running ``k`` smallest.
 
     Args:
-        d: ``(B, G * m)`` float32 (finite or +inf); column ``g + j * G`` is
-            member ``j`` of group ``g``.
-        group_min: ``(B, G)`` the minimum of each group, ``G >= k``.
-        k: entries per row.
+        tile: ``(B, T)`` float32 or float64 distances (finite or +inf, C
+            contiguous), column ``c`` of the tile being library row
+            ``col0 + c``; ``T`` a multiple of ``n_groups``.
+        col0: the library row of the tile's first column.
+        n_groups: ``G``, the strided groups the tile is split into (column
+            ``g + j * G`` belongs to group ``g``), ``G >= k``.
+        vals: ``(B, k)`` the running smallest values, sorted, ``+inf`` before
+            the first tile (of at least ``k`` finite entries); updated in place.
+        idx: ``(B, k)`` int64 their library rows; updated in place.
 
-    Returns:
-        ``(values, columns)``, ``(B, k)`` float32 and int64, smallest first;
-        among equal values the lower column comes first.
+    Among equal values the lower library row comes first, so the result does
+    not depend on how the library is cut into tiles.
 
-    Every one of the ``k`` smallest lies at or below the ``k``-th smallest
-    group minimum ``T`` (the ``k`` smallest minima are ``k`` entries no larger
-    than ``T``), and so in a group whose minimum is at most ``T``. Per row:
-    ``T`` by quickselect over the ``G`` minima, then only those groups'
-    entries are examined, each kept by insertion into a sorted list of
-    ``k``. That replaces a ``topk`` over the groups, a gather and a second
-    ``topk`` (three passes, two of them allocating), measured 1.5x to 1.7x
-    faster per query at 10,000 columns.
+    Per row: the minimum of each group, then only the groups whose minimum
+    is at or below the bound are examined, each entry kept by insertion
+    into the sorted list. The bound is the running ``k``-th smallest, or on
+    the first tile a value with at least ``k`` group minima under it (those
+    are ``k`` entries, so the ``k`` smallest lie at or below it).
     """
-    dn = d.detach().numpy()
-    gm = group_min.detach().contiguous().numpy()
-    n_groups = gm.shape[1]
-    if dn.ndim != 2 or gm.shape[0] != dn.shape[0] or dn.shape[1] % n_groups or not 1 <= k <= n_groups:
-        raise ValueError(f"smallest_k_grouped: d {dn.shape}, group minima {gm.shape} and k = {k} do not fit")
-    if not dn.flags.c_contiguous:
-        dn = np.ascontiguousarray(dn)
-    vals = np.empty((dn.shape[0], k), dn.dtype)
-    idx = np.empty((dn.shape[0], k), np.int64)
-    run(_smallest_serial, _smallest_parallel, dn.shape[0], dn, gm, dn.shape[1] // n_groups, vals, idx)
-    return torch.from_numpy(vals), torch.from_numpy(idx)
+    t, v, i = tile.detach().numpy(), vals.numpy(), idx.numpy()
+    if (t.ndim != 2 or v.shape != i.shape or v.shape[0] != t.shape[0] or not 1 <= v.shape[1] <= n_groups
+            or t.shape[1] % n_groups or v.dtype != t.dtype or i.dtype != np.int64):
+        raise ValueError(f"smallest_k_update: tile {t.shape} {t.dtype}, {n_groups} groups and running "
+                         f"values {v.shape} {v.dtype} / indices {i.shape} {i.dtype} do not fit")
+    if not (t.flags.c_contiguous and v.flags.c_contiguous and i.flags.c_contiguous):
+        raise ValueError("smallest_k_update: tile, vals and idx must be C-contiguous")
+    run(_update_serial, _update_parallel, t.shape[0], t, int(col0), int(n_groups), v, i, t.dtype.type(0.5))
