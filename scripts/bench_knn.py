@@ -11,10 +11,10 @@ Per library size:
 - scikit-learn ``KNeighborsClassifier(algorithm="brute")`` (its vote breaks
   ties by the lower class, ours by the nearer neighbour: agreement is given
   where its vote is not tied);
-- the fraction of the machine's GEMM ceiling each achieves, counting the
-  distance product only (2 N D FLOP per query); the ceiling is read from
-  ``docs/results/bench/roofline.json`` (``scripts/roofline.py``) or, when
-  that is missing, measured here (a 2048x2048 float32 ``torch.mm``);
+- the fraction of the machine's roof each achieves: the GEMM peak and the
+  memory bandwidth measured in the same run, FLOPs and bytes per query from
+  the cost model in ``scripts/ceiling.py`` (shared with
+  ``scripts/roofline.py``);
 - the FIFO library's add/evict cycle: ``TerrainLibrary.add`` of one image's
   60 cells at a time into a library full to its per-class capacity (so
   every add evicts), in cells/s, with the library checked against a
@@ -47,6 +47,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from ceiling import knn_cost, measure_ceilings, roof_fraction  # noqa: E402
+
 K, DIM, N_CLASSES = 25, 32, 3
 TARGET_VS_FAISS = 2.5
 ADD_BATCH = 60  # cells of one 500x500 image below the far field
@@ -56,27 +58,13 @@ def peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
-def gemm_ceiling(roofline: Path) -> tuple[float, str]:
-    """Peak float32 GEMM FLOP/s: from the roofline run if present, else measured now."""
-    if roofline.is_file():
-        peak = json.loads(roofline.read_text()).get("peak_flops")
-        if peak:
-            return float(peak), f"{roofline.relative_to(ROOT)} (scripts/roofline.py)"
-    import torch
-
-    a, b = torch.randn(2048, 2048), torch.randn(2048, 2048)
-    torch.mm(a, b)
-    best = min(_timed(lambda: torch.mm(a, b))[0] for _ in range(5))
-    return 2 * 2048**3 / best, "measured in this run (2048x2048 torch.mm)"
-
-
 def _timed(fn):
     w, c = time.perf_counter(), time.process_time()
     out = fn()
     return time.perf_counter() - w, time.process_time() - c, out
 
 
-def bench_search(n_lib: int, n_queries: int, repeats: int, peak: float, seed: int = 0) -> dict:
+def bench_search(n_lib: int, n_queries: int, repeats: int, ceil: dict, seed: int = 0) -> dict:
     import torch
     from sklearn.neighbors import KNeighborsClassifier
 
@@ -114,13 +102,15 @@ def bench_search(n_lib: int, n_queries: int, repeats: int, peak: float, seed: in
         for name, fn in peers.items():
             w, c, preds[name] = _timed(fn)
             wall[name], cpu[name] = min(wall[name], w), min(cpu[name], c)
-    flop = 2.0 * n_lib * DIM
+    cost = knn_cost(n_lib, DIM)
     res: dict = {"n_library": n_lib, "n_queries": n_queries, "k": K, "dim": DIM, "repeats": repeats,
-                 "flop_per_query": flop, "peers": {}}
+                 "flop_per_query": cost["flops"], "bytes_per_query": cost["bytes"], "peers": {}}
     for name in peers:
         qps = n_queries / wall[name]
+        roof = roof_fraction(cost["flops"], cost["bytes"], qps, ceil["peak"], ceil["bandwidth"])
         res["peers"][name] = {"queries_per_s": qps, "queries_per_cpu_s": n_queries / cpu[name],
-                              "gflop_per_s": qps * flop / 1e9, "fraction_of_gemm_ceiling": qps * flop / peak}
+                              "gflop_per_s": roof["gflops"], "fraction_of_roof": roof["fraction"],
+                              "roof_bound": roof["bound"]}
     proba = sk.predict_proba(q)
     top = np.sort(proba, 1)
     untied = top[:, -1] > top[:, -2]
@@ -179,9 +169,10 @@ def markdown(results: dict) -> str:
     lines = [f"# k-NN benchmark ({'quick' if results['quick'] else 'full'})", "",
              f"torch {m['torch']}, {m['torch_threads']} threads of {m['cores']} cores, FAISS "
              f"{m.get('faiss') or 'absent'} ({m.get('faiss_threads', '-')} threads), load average (1 min) "
-             f"{m['load_1min']:.2f}; k = {K}, {DIM}-d, {N_CLASSES} classes; GEMM ceiling "
-             f"{results['gemm_ceiling_flops'] / 1e9:.0f} GFLOP/s from {results['gemm_ceiling_source']}", "",
-             "| library | queries | way | queries/s | queries/CPU-s | GFLOP/s | fraction of GEMM ceiling | "
+             f"{m['load_1min']:.2f}; k = {K}, {DIM}-d, {N_CLASSES} classes; the roof in this run: GEMM "
+             f"{results['ceiling']['peak'] / 1e9:.0f} GFLOP/s, bandwidth {results['ceiling']['bandwidth'] / 1e9:.1f} GB/s "
+             "(cost model: scripts/ceiling.py)", "",
+             "| library | queries | way | queries/s | queries/CPU-s | GFLOP/s | fraction of roof | "
              "ours / way (wall) | ours / way (CPU) |",
              "|---:|---:|---|---:|---:|---:|---:|---:|---:|"]
     for r in results["search"]:
@@ -191,7 +182,7 @@ def markdown(results: dict) -> str:
             rc = ours["queries_per_cpu_s"] / p["queries_per_cpu_s"]
             lines.append(f"| {r['n_library']:,} | {r['n_queries']:,} | {name} | {p['queries_per_s']:,.0f} | "
                          f"{p['queries_per_cpu_s']:,.0f} | {p['gflop_per_s']:.1f} | "
-                         f"{100 * p['fraction_of_gemm_ceiling']:.1f} % | "
+                         f"{100 * p['fraction_of_roof']:.1f} % | "
                          + ("-" if name == "ours" else f"{rw:.2f}x") + " | "
                          + ("-" if name == "ours" else f"{rc:.2f}x") + " |")
     lines += ["", f"Target: ours >= {TARGET_VS_FAISS}x FAISS IndexFlatL2 with the same predictions.", "",
@@ -209,8 +200,9 @@ def markdown(results: dict) -> str:
     for f in results["fifo"]:
         lines.append(f"| {f['n_library']:,} | {f['capacity_per_class']:,} | {f['adds']} | {f['cells_per_s']:,.0f} | "
                      f"{f['cells_per_cpu_s']:,.0f} | {f['same_as_reference_fifo']} |")
-    lines += ["", "FLOP per query counts the distance product only (2 N D); the selection is extra work the "
-              "ceiling does not count. Regenerate with the command in `scripts/bench_knn.py`'s docstring."]
+    lines += ["", "FLOP per query: the distance product (2 N D) and the merge's comparisons (3 N); bytes: the query "
+              "and the library once per 64-query block. Regenerate with the command in `scripts/bench_knn.py`'s "
+              "docstring."]
     return "\n".join(lines) + "\n"
 
 
@@ -223,7 +215,6 @@ def main(argv=None) -> int:
                                                 "size above it; default 200,000, quick 20,000)")
     ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats, best of each (default 3)")
     ap.add_argument("--adds", type=int, help="FIFO adds of 60 cells (default 400, quick 60)")
-    ap.add_argument("--roofline", default=str(ROOT / "docs" / "results" / "bench" / "roofline.json"))
     ap.add_argument("--json", metavar="PATH", help="also write the results as JSON")
     ap.add_argument("--md", metavar="PATH", help="also write the tables as markdown")
     args = ap.parse_args(argv)
@@ -234,7 +225,7 @@ def main(argv=None) -> int:
         ap.error(f"--libraries: sizes must be at least {16 * K}, got {args.libraries!r}")
     base_q = args.queries or (20_000 if args.quick else 200_000)
     adds = args.adds or (60 if args.quick else 400)
-    peak, source = gemm_ceiling(Path(args.roofline))
+    ceil = measure_ceilings(args.quick)
     machine = {"torch": torch.__version__, "torch_threads": torch.get_num_threads(), "cores": os.cpu_count(),
                "load_1min": os.getloadavg()[0], "python": platform.python_version()}
     try:
@@ -243,11 +234,10 @@ def main(argv=None) -> int:
         machine["faiss"], machine["faiss_threads"] = faiss.__version__, faiss.omp_get_max_threads()
     except ImportError:
         pass
-    results: dict = {"quick": args.quick, "machine": machine, "gemm_ceiling_flops": peak,
-                     "gemm_ceiling_source": source, "search": [], "fifo": []}
+    results: dict = {"quick": args.quick, "machine": machine, "ceiling": ceil, "search": [], "fifo": []}
     for n_lib in sizes:
         n_q = max(1000, base_q * 10_000 // max(n_lib, 10_000))
-        r = bench_search(n_lib, n_q, args.repeats, peak)
+        r = bench_search(n_lib, n_q, args.repeats, ceil)
         results["search"].append(r)
         print(f"k-NN k={K}, {DIM}-d, {n_q:,} queries x {n_lib:,} library (best of {args.repeats}):")
         for name, p in r["peers"].items():
@@ -256,7 +246,7 @@ def main(argv=None) -> int:
                 extra = (f"   ours/{name} = {r['peers']['ours']['queries_per_s'] / p['queries_per_s']:.2f}x wall, "
                          f"{r['peers']['ours']['queries_per_cpu_s'] / p['queries_per_cpu_s']:.2f}x CPU")
             print(f"  {name:<8}{p['queries_per_s']:>10,.0f} q/s {p['queries_per_cpu_s']:>10,.0f} q/CPU-s "
-                  f"{100 * p['fraction_of_gemm_ceiling']:5.1f} % of the GEMM ceiling{extra}")
+                  f"{100 * p['fraction_of_roof']:5.1f} % of the roof{extra}")
         if "agree_faiss" in r:
             print(f"  same predictions as FAISS {100 * r['agree_faiss']:.3f} %, same neighbour sets "
                   f"{100 * r['same_neighbour_sets_faiss']:.3f} % (target ours/faiss >= {TARGET_VS_FAISS}x)")

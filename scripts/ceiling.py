@@ -87,12 +87,16 @@ def descriptor_cost(module, cell_size: int = 50) -> dict:
     return {"flops": float(implemented_ops(module, cell_size)), "bytes": float(moved), "note": note}
 
 
-def knn_cost(n_library: int, dim: int = 32, block: int = 512) -> dict:
-    """``{"flops", "bytes", "note"}`` per query of the exact k-NN search."""
-    flops = 2.0 * dim * n_library + 3.0 * n_library  # distance GEMM + norms and the group minima pass
-    moved = dim * F4 + n_library * dim * F4 / block + n_library * F4 * 2
+def knn_cost(n_library: int, dim: int = 32, block: int = 64) -> dict:
+    """``{"flops", "bytes", "note"}`` per query of the exact k-NN search as
+    run: per block of ``block`` queries, each library tile's distance product
+    and the running top-k merge read the tile while its distances stay in
+    cache (:mod:`asas_torch.classify.knn_tiles`), so memory traffic is the
+    query and the library once per block."""
+    flops = 2.0 * dim * n_library + 3.0 * n_library  # distance GEMM + norms and the merge's comparisons
+    moved = dim * F4 + n_library * dim * F4 / block
     return {"flops": flops, "bytes": moved,
-            "note": f"query, the library once per {block}-query block, the distance block written and read"}
+            "note": f"query, the library once per {block}-query block (the distance tile stays in cache)"}
 
 
 def roof_fraction(flops: float | None, moved: float, per_s: float, peak: float, bandwidth: float) -> dict:
