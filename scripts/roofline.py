@@ -232,9 +232,10 @@ def report(rows, peak, bw, e2e, env) -> str:
         "- **Textons**: the FLOPs are FFTs (counted as 5 n log2 n), which run at a small fraction of a GEMM's rate; "
         "per-cell FFTs of 64x64 padded cells also pay planning and padding per cell. Overlap-save FFTs of whole "
         "tiles or separable filters are the ways up (issue 15).",
-        "- **k-NN**: the distances are a 32-deep GEMM (skinny, so below peak), then the selection pass reads every "
-        "distance once: at 8 FLOP per byte the stage sits left of the machine balance, in the memory-bound part of "
-        "the roof.",
+        "- **k-NN**: per block of 64 queries and library tile of at most 5,120 rows, one 32-deep GEMM (skinny, so "
+        "below peak), then a compiled merge into each query's running k smallest while the tile's distances are "
+        "still in cache: memory traffic is the library once per block, and the merge's comparisons are the rest "
+        "of the time.",
         "- **Reading**: PNG decoding (zlib inflate and un-filtering) and PDS label parsing (pure Python in pdr, "
         "about 8 ms of a 16 ms read) are neither FLOP- nor bandwidth-bound; they bound the archive end to end.",
     ]
