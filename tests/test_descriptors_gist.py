@@ -77,6 +77,27 @@ class TestGISTReference:
         assert rel_err(gist(x, ri="none", conv=conv).numpy(), auto) < 1e-4
 
 
+class TestCorrelatePaths:
+    """kornia's filter2d (the reference path), one conv2d and the FFT agree
+    with scipy.ndimage's mirror-border correlation."""
+
+    def test_filter2d_conv2d_fft_equal_ndimage(self):
+        from asas_torch.descriptors.filters import FFTBank, correlate_conv2d, correlate_direct, correlate_fft, mr8_bank
+
+        cells = textured_cells(2, seed=6)[:, :30, :40]
+        x = torch.from_numpy(cells)[:, None]  # float64
+        g = gabor_bank((2.0,), 4, "2sigma")[0]  # complex 13x13
+        for bank in (np.concatenate([g.real, g.imag]), mr8_bank((1.0,), 2, 25)):
+            w = torch.from_numpy(bank[:, None])
+            kornia_out, conv_out = correlate_direct(x, w), correlate_conv2d(x, w)
+            r = bank.shape[-1] // 2
+            fft_out = correlate_fft(x, FFTBank(bank, (30 + 2 * r, 40 + 2 * r)))
+            ref = np.stack([[ndi.correlate(c, k, mode="mirror") for k in bank] for c in cells])
+            for out in (kornia_out, conv_out, fft_out):
+                assert out.shape == ref.shape and out.dtype == torch.float64
+                np.testing.assert_allclose(out.numpy(), ref, atol=1e-12)
+
+
 class TestGISTKernel:
     """The fused CPU recombination against the torch ops of the same definition."""
 
@@ -89,11 +110,30 @@ class TestGISTKernel:
         bs, h, w = 40, 7, 9
         u = n // 2 + 1
         pairs = [j for j in range(u) if 0 < j and 2 * j != n]
-        prod = torch.randn(u, 2 * h, 2 * bs * w, dtype=dtype, generator=torch.Generator().manual_seed(n))
+        prod = torch.randn(u, 2 * h * bs, 2 * w, dtype=dtype, generator=torch.Generator().manual_seed(n))
         a = G._recombined_mean_abs(prod, bs, h, w, n, pairs)
         b = G._recombined_mean_abs_torch(prod, bs, h, w, n, pairs)
         assert a.shape == (bs, n) and a.dtype == dtype
         assert torch.allclose(a, b, rtol=1e-5 if dtype == torch.float32 else 1e-12)
+
+    @pytest.mark.parametrize("n", [8, 6, 5, 2, 1])
+    def test_skipped_products_are_zero(self, n):
+        # The buffered products skip theta = 0's imaginary column and theta =
+        # 90 deg's imaginary row products; they equal the full products.
+        import importlib
+
+        G = importlib.import_module("asas_torch.descriptors.gist")
+        scale = G._GaborScale(gabor_bank((2.0,), n, "2sigma")[0])
+        assert scale.real_factors() == (True, n % 2 == 0)
+        bs, h, w = 3, 20, 24
+        x = torch.from_numpy(textured_cells(bs, size=24, seed=n))[:, :h].transpose(0, 1).reshape(h, bs * w)
+        cst, rst, _ = scale.matrices(h, w)
+        full = torch.bmm(torch.mm(cst, x).view(rst.shape[0], 2 * h * bs, w), rst)
+        u = rst.shape[0]
+        bufs = (torch.full((u * 2 * h * bs * w,), 7.0, dtype=torch.float64),
+                torch.full((u * 2 * h * bs * 2 * w,), 7.0, dtype=torch.float64))  # stale values must not leak
+        ours = G._separable_products_into(x, cst, rst, scale.real_factors(), bufs, bs, h, w)
+        torch.testing.assert_close(ours, full, rtol=0, atol=1e-12)
 
     def test_torch_path_matches_reference(self, monkeypatch):
         import importlib
@@ -131,7 +171,11 @@ class TestGISTModule:
         m = GIST()
         assert m(x).shape == (3, 32) and m.out_dim == 32 and m.min_size == 37
         assert torch.equal(m(x), gist(x))
-        assert m.kernels_real.shape == (32, 37, 37) and not any(True for _ in m.parameters())
+        assert m.kernels.shape == (32, 37, 37) and not any(True for _ in m.parameters())
+        # nothing registered that the module would not compute with
+        assert not any(True for _ in m.buffers()) and m.state_dict() == {}
+        # the bank as built: scale 1 (7x7) in the centre of the zero-padded stack
+        np.testing.assert_array_equal(m.kernels[:8, 15:22, 15:22].numpy(), gabor_bank((1.0,), 8, "2sigma")[0])
 
     def test_too_small_and_bad_options(self):
         with pytest.raises(DescriptorInputError, match=r"smaller than the largest filter support 37x37"):

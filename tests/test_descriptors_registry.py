@@ -94,6 +94,27 @@ class TestBatchIndependence:
         assert torch.allclose(stream, full, rtol=1e-5, atol=1e-7)
 
 
+class TestMemoryBatches:
+    def test_slices_cover_in_order_within_budget(self):
+        from asas_torch.descriptors.batching import batch_size, memory_batches
+
+        for n, per, budget in [(10, 4, 12), (7, 5, 100), (5, 50, 10), (1, 1, 1)]:
+            parts = list(memory_batches(n, per, budget))
+            assert [i for sl in parts for i in range(n)[sl]] == list(range(n))
+            sizes = [sl.stop - sl.start for sl in parts]
+            assert all(s == batch_size(per, budget) for s in sizes[:-1]) and 1 <= sizes[-1] <= sizes[0]
+            assert sizes[0] == min(n, max(1, budget // per)) and (sizes[0] == 1 or sizes[0] * per <= budget)
+        assert list(memory_batches(0, 8, 64)) == []
+
+    def test_bad_sizes(self):
+        from asas_torch.descriptors.batching import memory_batches
+
+        with pytest.raises(ValueError, match="bytes_per_item: expected a positive byte count, got 0"):
+            list(memory_batches(3, 0, 10))
+        with pytest.raises(ValueError, match="budget: expected a positive byte count, got -1"):
+            list(memory_batches(3, 4, -1))
+
+
 class TestBadInput:
     @pytest.mark.parametrize("name", ["hog", "gist", "textons"])
     def test_errors(self, descriptors, name):

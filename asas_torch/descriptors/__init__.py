@@ -12,9 +12,8 @@ Build them from a config with :func:`build_descriptor`; stream large sets of
 cells with :func:`describe`. See ``docs/descriptors.md``.
 """
 
-from ._base import Descriptor
+from ._base import Descriptor, tile_cells
 from ._checks import DescriptorInputError, NotFittedError
-from .dense import tile_cells
 from .gist import GIST, gist
 from .hog import HOG, hog
 from .registry import DESCRIPTORS, build_descriptor, describe, register_descriptor

@@ -7,9 +7,24 @@ from torch import nn
 
 from ._checks import check_cells, check_option
 
-__all__ = ["Descriptor", "MODES"]
+__all__ = ["Descriptor", "MODES", "tile_cells"]
 
 MODES = ("cell", "dense")
+
+
+def tile_cells(images: torch.Tensor, cell_size: int) -> tuple[torch.Tensor, tuple[int, int]]:
+    """Cut ``(N, 1, H, W)`` images into full ``cell_size`` cells, row-major per image.
+
+    Returns:
+        ``(N * rows * cols, 1, cell_size, cell_size)`` cells and ``(rows, cols)``.
+    """
+    if isinstance(cell_size, bool) or not isinstance(cell_size, int) or cell_size < 1:
+        raise ValueError(f"cell_size: expected a positive integer, got {cell_size!r}")
+    n, _, h, w = images.shape
+    rows, cols = h // cell_size, w // cell_size
+    x = images[:, :, : rows * cell_size, : cols * cell_size]
+    x = x.reshape(n, 1, rows, cell_size, cols, cell_size).permute(0, 2, 4, 1, 3, 5)
+    return x.reshape(n * rows * cols, 1, cell_size, cell_size), (rows, cols)
 
 
 class Descriptor(nn.Module):
@@ -60,8 +75,6 @@ class Descriptor(nn.Module):
         Returns:
             ``(N, H // cell_size, W // cell_size, out_dim)``.
         """
-        from .dense import tile_cells
-
         if isinstance(cell_size, bool) or not isinstance(cell_size, int) or cell_size < 1:
             raise ValueError(f"cell_size: expected a positive integer, got {cell_size!r}")
         images = check_cells(images, max(cell_size, self.min_size), f"{type(self).__name__}.describe_image")

@@ -68,7 +68,11 @@ def implemented_ops(descriptor, cell_size: int = 50) -> int:
                 total += 2 * 2 * k * n * n * s.side**2  # real + imaginary, multiply-add
             elif path == "separable":
                 u = k // 2 + 1  # unique orientations (theta, pi - theta share)
-                total += 2 * (n * n * 2 * u * n + u * 2 * n * n * 2 * n) + 10 * k * n * n
+                col0_real, last_real = s.real_factors()  # zero products skipped
+                # column pass (real cell, complex kernel), then row pass (complex x complex)
+                col = (2 * u - col0_real) * n**3
+                row = (4 * u - 2 * col0_real - 2 * last_real) * n**3
+                total += 2 * (col + row) + 10 * k * n * n
             else:
                 f = fft_size(n + 2 * s.radius)
                 total += _fft_flops(f, f) + k * (6 * f * f + _fft_flops(f, f) * (1 + n / f) / 2)

@@ -14,25 +14,12 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from .filters import FFTBank, correlate_direct, correlate_fft, fft_size
+from ._base import tile_cells
+from .batching import memory_batches
+from .filters import DIRECT_MAX_KERNEL, FFTBank, correlate_conv2d, correlate_direct, correlate_fft, fft_size
 from .rotation import rotate_invariant
 
 __all__ = ["tile_cells", "dense_gist", "dense_textons"]
-
-
-def tile_cells(images: torch.Tensor, cell_size: int) -> tuple[torch.Tensor, tuple[int, int]]:
-    """Cut ``(N, 1, H, W)`` images into full ``cell_size`` cells, row-major per image.
-
-    Returns:
-        ``(N * rows * cols, 1, cell_size, cell_size)`` cells and ``(rows, cols)``.
-    """
-    if not isinstance(cell_size, int) or cell_size < 1:
-        raise ValueError(f"cell_size: expected a positive integer, got {cell_size!r}")
-    n, _, h, w = images.shape
-    rows, cols = h // cell_size, w // cell_size
-    x = images[:, :, : rows * cell_size, : cols * cell_size]
-    x = x.reshape(n, 1, rows, cell_size, cols, cell_size).permute(0, 2, 4, 1, 3, 5)
-    return x.reshape(n * rows * cols, 1, cell_size, cell_size), (rows, cols)
 
 
 #: Side of a dense tile in pixels (about): large enough that the halo is a
@@ -78,29 +65,28 @@ def _tiled_fft(tiles: torch.Tensor, kernels, radius: int, cache: dict, key, redu
         n = fft_size(side)
         cache[full] = FFTBank(kernels, (n, n))
     fb = cache[full]
-    per_tile = fb.spectrum.shape[0] * fb.size[0] * fb.size[1] * 8
-    sub = max(1, budget // per_tile)
     parts = []
-    for i in range(0, tiles.shape[0], sub):
-        r = correlate_fft(tiles[i : i + sub], fb, padded=True)
+    for sl in memory_batches(tiles.shape[0], fb.bytes_per_cell(), budget):
+        r = correlate_fft(tiles[sl], fb, padded=True)
         parts.append(reduce(r) if reduce else r)
     return torch.cat(parts)
 
 
-def dense_gist(images: torch.Tensor, bank: list, cell_size: int, ri: str, conv: str = "auto") -> torch.Tensor:
+def dense_gist(images: torch.Tensor, bank: list, reference: bool, cell_size: int, ri: str) -> torch.Tensor:
     """GIST per cell from whole-image Gabor responses (mirror at the image border only).
 
-    Small kernels are applied to the whole image with ``conv2d``; larger ones
-    by FFT over overlapping tiles whose halos hold the real neighbours.
+    Kernels up to ``DIRECT_MAX_KERNEL`` are applied to the whole image with
+    one ``conv2d``; larger ones by FFT over overlapping tiles whose halos hold
+    the real neighbours (the separable path needs each cell's own border).
 
     Args:
         images: ``(N, 1, H, W)``; bank: the module's per-scale Gabor kernels.
+        reference: every scale through ``kornia.filters.filter2d`` on the
+            whole image (``conv="direct"``, the reference path).
 
     Returns:
         ``(N, rows, cols, S * n)``.
     """
-    from .gist import _path
-
     n_img, _, h, w = images.shape
     rows, cols = h // cell_size, w // cell_size
     out = []
@@ -109,8 +95,8 @@ def dense_gist(images: torch.Tensor, bank: list, cell_size: int, ri: str, conv: 
         per_scale = []
         for s in bank:
             n = s.kernels.shape[0]
-            if _path(s.side, conv) == "direct":
-                resp = correlate_direct(x, s.weight.to(x.dtype))
+            if reference or s.side <= DIRECT_MAX_KERNEL:
+                resp = (correlate_direct if reference else correlate_conv2d)(x, s.weight(x.device, x.dtype))
                 re, im = resp[:, :n], resp[:, n:]
                 mag = torch.addcmul(re * re, im, im).sqrt_()[..., : rows * cell_size, : cols * cell_size]
             else:
@@ -139,10 +125,10 @@ def dense_textons(images: torch.Tensor, mr8, textons: torch.Tensor, cell_size: i
         mr = _tiled_fft(tiles, mr8.kernels, mr8.radius, mr8._fft, "dense", reduce=mr8.reduce)
         mr = _untile(mr.to(img.dtype), grid, t, cell_size, rows, cols)  # (1, 8, rows*cs, cols*cs)
         x2 = mr[0].flatten(1).T  # (pixels, 8)
-        tx = textons.to(x2.dtype)
+        tx = textons.to(x2.device, x2.dtype)
         label = torch.addmm(tx.pow(2).sum(1), x2, tx.T, alpha=-2).argmin(1)
-        ii = torch.arange(rows * cell_size) // cell_size
-        jj = torch.arange(cols * cell_size) // cell_size
+        ii = torch.arange(rows * cell_size, device=x2.device) // cell_size
+        jj = torch.arange(cols * cell_size, device=x2.device) // cell_size
         cell = (ii[:, None] * cols + jj[None, :]).flatten()
         counts = torch.bincount(cell * k + label, minlength=rows * cols * k).reshape(rows, cols, k)
         out.append(counts.to(torch.float32) / float(cell_size * cell_size))

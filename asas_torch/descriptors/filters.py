@@ -35,17 +35,19 @@ __all__ = [
     "mr8_bank",
     "MR8_SUPPORT",
     "correlate_direct",
+    "correlate_conv2d",
     "correlate_fft",
     "correlate_fft_packed",
+    "fft_work",
     "fft_bank_for",
     "FFTBank",
     "fft_size",
     "DIRECT_MAX_KERNEL",
 ]
 
-#: Largest Gabor kernel side for which "auto" uses direct ``conv2d``; larger
-#: ones use the separable matrix form (measured on 50x50 cells: direct wins
-#: at 7x7, separable from 13x13 on; see ``gist._path``).
+#: Largest Gabor kernel side that dense mode filters with one ``conv2d``
+#: over the whole image (larger ones: FFT over halo tiles). Per cell,
+#: ``conv="auto"`` is separable at every scale (see ``gist._path``).
 DIRECT_MAX_KERNEL = 7
 
 #: Side of the MR8 kernels (Varma & Zisserman's 49x49 support).
@@ -223,10 +225,27 @@ def mr8_bank(scales=(1.0, 2.0, 4.0), n_orientations: int = 6, support: int = MR8
 
 
 def correlate_direct(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """Mirror-padded correlation of ``x (B,1,h,w)`` with ``weight (K,1,k,k)`` -> ``(B,K,h,w)``."""
+    """Mirror-padded correlation of ``x (B,1,h,w)`` with ``weight (K,1,k,k)`` -> ``(B,K,h,w)``.
+
+    The torch reference path: ``kornia.filters.filter2d`` (``border_type=
+    "reflect"``, correlation), with the ``K`` kernels as kornia's per-sample
+    kernels over a ``(K, B, h, w)`` view of the cells. Faster for many kernels
+    on one channel is :func:`correlate_conv2d` (one ``conv2d`` with ``K``
+    output channels; kornia's depthwise form measured 2.7x slower for GIST's
+    16 7x7 kernels); the tests check the two equal.
+    """
+    from kornia.filters import filter2d
+
+    k, b = weight.shape[0], x.shape[0]
+    out = filter2d(x[:, 0].unsqueeze(0).expand(k, b, *x.shape[-2:]), weight[:, 0].to(x.dtype), border_type="reflect")
+    return out.transpose(0, 1)
+
+
+def correlate_conv2d(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """:func:`correlate_direct` as one ``conv2d`` (mirror padding, then ``K`` output channels)."""
     r = weight.shape[-1] // 2
     xp = F.pad(x, (r, r, r, r), mode="reflect") if r else x
-    return F.conv2d(xp, weight)
+    return F.conv2d(xp, weight.to(x.dtype))
 
 
 def fft_size(n: int) -> int:
@@ -268,9 +287,28 @@ class FFTBank:
         buf = np.zeros((kernels.shape[0], *self.size), dtype=np.complex128)
         buf[:, :k, :k] = kernels[:, ::-1, ::-1]
         buf = np.roll(buf, (-self.radius, -self.radius), axis=(1, 2))
-        spec = np.fft.fft2(buf)
-        self.spectrum = torch.from_numpy(spec.astype(np.complex64))
-        self.spectrum_double = torch.from_numpy(spec)  # for float64 input (tests, gradcheck)
+        self._spectrum128 = np.fft.fft2(buf)
+        self.n_channels = self._spectrum128.shape[0]
+        self._on: dict = {}
+
+    def spectrum_for(self, device, double: bool) -> torch.Tensor:
+        """The spectrum as ``complex128`` (``double``) or ``complex64`` on
+        ``device``, built once per (device, precision) from the complex128
+        master, so the module follows its input to any device."""
+        key = (torch.device(device), bool(double))
+        if key not in self._on:
+            spec = self._spectrum128 if double else self._spectrum128.astype(np.complex64)
+            self._on[key] = torch.from_numpy(spec).to(key[0])
+        return self._on[key]
+
+    @property
+    def spectrum(self) -> torch.Tensor:
+        """The complex64 spectrum on the CPU."""
+        return self.spectrum_for("cpu", False)
+
+    def bytes_per_cell(self, double: bool = False) -> int:
+        """Bytes of the complex products of one cell (for sub-batching)."""
+        return self.n_channels * self.size[0] * self.size[1] * (16 if double else 8)
 
 
 def fft_bank_for(cache: dict, kernels: np.ndarray, radius: int, h: int, w: int) -> "FFTBank":
@@ -281,16 +319,30 @@ def fft_bank_for(cache: dict, kernels: np.ndarray, radius: int, h: int, w: int) 
     return cache[(h, w)]
 
 
-def correlate_fft_packed(x: torch.Tensor, bank: FFTBank, padded: bool = False) -> tuple[torch.Tensor, slice]:
+def fft_work(bank: FFTBank, n_cells: int, device="cpu", double: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+    """Two reusable ``(n_cells, C, H, W)`` complex buffers for :func:`correlate_fft_packed`."""
+    dtype = torch.complex128 if double else torch.complex64
+    return tuple(torch.empty((n_cells, bank.n_channels, *bank.size), dtype=dtype, device=device) for _ in range(2))
+
+
+def correlate_fft_packed(x: torch.Tensor, bank: FFTBank, padded: bool = False, work=None):
     """The FFT correlation of :func:`correlate_fft` before unpacking.
 
+    Args:
+        x, bank, padded: as for :func:`correlate_fft`.
+        work: optional pair of complex buffers from :func:`fft_work` with at
+            least ``B`` cells, of ``x``'s precision: the spectra products and
+            the inverse transform go there instead of into fresh memory
+            (reused across sub-batches, they stay in the caches and cost no
+            page faults).
+
     Returns:
-        ``(out, rows)``: ``out`` is ``(B, C, H, w)`` complex, where ``H`` is
-        the padded height and ``rows`` the slice of it that holds the ``h``
-        output rows. For a real bank, real kernel ``q`` is the real (even
-        ``q``) or imaginary (odd ``q``) part of channel ``q // 2``. Fused
-        consumers (:mod:`asas_torch.kernels`) read it in place, without the copy
-        that unpacking costs.
+        ``(out, rows, cols)``: ``out`` is ``(B, C, H, W)`` complex at the
+        padded FFT size, and ``rows``, ``cols`` the slices of it that hold
+        the ``h x w`` output. For a real bank, real kernel ``q`` is the real
+        (even ``q``) or imaginary (odd ``q``) part of channel ``q // 2``.
+        Fused consumers (:mod:`asas_torch.kernels`) read it in place, without
+        the copy that unpacking costs.
     """
     r = bank.radius
     double = x.dtype == torch.float64
@@ -301,11 +353,18 @@ def correlate_fft_packed(x: torch.Tensor, bank: FFTBank, padded: bool = False) -
     else:
         h, w = x.shape[-2:]
         xp = F.pad(x, (r, r, r, r), mode="reflect") if r else x
-    spec = torch.fft.fft2(xp, s=bank.size) * (bank.spectrum_double if double else bank.spectrum)
-    # Inverse transform pruned to the columns, then rows, that are kept
-    # (the contiguous axis first: measured 2.5x faster than the other order).
-    out = torch.fft.ifft(spec, dim=-1)[..., r : r + w]
-    return torch.fft.ifft(out, dim=-2), slice(r, r + h)
+    spec = torch.fft.fft2(xp, s=bank.size)
+    kernel = bank.spectrum_for(x.device, double)
+    # One full 2-D inverse on contiguous memory: measured 1.2-1.5x faster per
+    # MR8 cell than inverting along the columns, cutting them to the kept
+    # ones and then inverting the rows (fewer 1-D transforms, but a strided
+    # second pass and twice the allocations).
+    if work is None:
+        out = torch.fft.ifft2(spec * kernel)
+    else:
+        b = x.shape[0]
+        out = torch.fft.ifft2(torch.mul(spec, kernel, out=work[0][:b]), out=work[1][:b])
+    return out, slice(r, r + h), slice(r, r + w)
 
 
 def correlate_fft(x: torch.Tensor, bank: FFTBank, padded: bool = False) -> torch.Tensor:
@@ -322,8 +381,8 @@ def correlate_fft(x: torch.Tensor, bank: FFTBank, padded: bool = False) -> torch
         ``(B, K, h, w)`` responses (``(B, K, h - 2r, w - 2r)`` if ``padded``),
         complex for complex kernels.
     """
-    full, rows = correlate_fft_packed(x, bank, padded)
-    out = full[..., rows, :]
+    full, rows, cols = correlate_fft_packed(x, bank, padded)
+    out = full[..., rows, cols]
     if bank.complex:
         return out
     b, _, h, w = out.shape

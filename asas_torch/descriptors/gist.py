@@ -10,45 +10,56 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from ._base import Descriptor
 from asas_torch.kernels import fused_cpu
 
+from ._base import Descriptor
 from ._checks import check_cells, check_option, check_scales
-from .filters import DIRECT_MAX_KERNEL, FFTBank, correlate_direct, correlate_fft, correlation_matrix, fft_bank_for, gabor_bank
+from .batching import batch_size, memory_batches
+from .dense import dense_gist
+from .filters import FFTBank, correlate_direct, correlate_fft, correlation_matrix, fft_bank_for, gabor_bank
 from .rotation import RI_MODES, rotate_invariant
 
 __all__ = ["GIST", "gist", "WAVELENGTHS", "CONV_MODES"]
 
 WAVELENGTHS = ("4", "8", "16", "2sigma", "4sigma")
 CONV_MODES = ("auto", "direct", "fft", "separable")
-#: Bytes of complex FFT intermediates per sub-batch (keeps memory bounded and
-#: the working set near the caches).
-_FFT_BUDGET = 12 * 2**20
+#: Bytes of temporaries per sub-batch (keeps memory bounded and the working
+#: set near the caches).
+_BUDGET = 12 * 2**20
+#: The separable path's sub-batch per thread: its products stay in a core's
+#: L2 cache (measured, one thread, 50x50 cells: 8-16 cells per block 80 us
+#: per cell and scale, 40 cells 158 us). The GEMMs split a block over the
+#: threads, so the block grows with them (and has fewer parallel regions).
+_SEPARABLE_BUDGET = 4 * 2**20
 
 
 def _path(kernel_side: int, conv: str) -> str:
-    # "auto": direct conv2d for the smallest kernels, the separable GEMM form
-    # above. Measured (cells per CPU-second, 50x50 cells, 8 orientations):
-    # sigma 1 (7x7) direct 2,800 / separable 2,140 / FFT 1,050; sigma 2 (13x13)
-    # 1,770 / 2,340 / 1,210; sigma 4 (25x25) 780 / 2,240 / 780; sigma 6
-    # (37x37) 360 / 2,020 / 670. Rerun with scripts/bench_descriptors.py
-    # --conv-sweep on the target machine.
+    # "auto": the separable GEMM form at every scale. Measured in CPU time per
+    # cell, one thread, 50x50 cells, 8 orientations, alternating in one
+    # process: 7x7 kernels separable 104 us against 159 us for one conv2d
+    # (before the separable path was blocked to the L2 cache and skipped its
+    # zero products, conv2d won at 7x7); 13x13 to 37x37 separable 83-93 us.
+    # scripts/bench_descriptors.py --conv-sweep reruns the per-scale sweep.
     if conv == "auto":
-        return "direct" if kernel_side <= DIRECT_MAX_KERNEL else "separable"
+        return "separable"
     return conv
 
 
 class _GaborScale:
-    """One scale's 8 complex kernels, ready for direct and FFT correlation."""
+    """One scale's 8 complex kernels and the operators derived from them.
+
+    The float64 numpy kernels are the masters; the tensors a path computes
+    with (``conv2d`` weights, FFT spectra, separable matrices) are built from
+    them once per (device, dtype, cell size) and cached, so the descriptor
+    computes on whatever device its input is on.
+    """
 
     def __init__(self, kernels: np.ndarray):
         self.kernels = kernels
         self.side = kernels.shape[-1]
         self.radius = self.side // 2
-        # Real parts then imaginary parts as one real conv2d weight.
-        # float64 masters, cast to the input's dtype per call (a few hundred values).
-        self.weight = torch.from_numpy(np.concatenate([kernels.real, kernels.imag])[:, None])
         self._fft = {}
+        self._ops = {}
         # Separable factors: g[y, x] = col[y] * row[x] (exact for the isotropic
         # Gabor): row = middle row / sqrt(centre), col = middle column / sqrt(centre).
         r = self.radius
@@ -56,100 +67,172 @@ class _GaborScale:
         self.row, self.col = kernels[:, r, :] / centre, kernels[:, :, r] / centre
         if not np.allclose(self.col[:, :, None] * self.row[:, None, :], kernels, rtol=1e-9, atol=1e-12):
             raise ValueError("Gabor kernels are not separable (anisotropic sigma?)")
-        self._mats = {}
+
+    def _cached(self, key, build):
+        if key not in self._ops:
+            self._ops[key] = build()
+        return self._ops[key]
+
+    def weight(self, device, dtype) -> torch.Tensor:
+        """Real parts then imaginary parts as one ``(2n, 1, k, k)`` conv weight."""
+        k = self.kernels
+        return self._cached(("weight", torch.device(device), dtype), lambda: torch.from_numpy(
+            np.concatenate([k.real, k.imag])[:, None]).to(device, dtype))
 
     def fft(self, h: int, w: int) -> FFTBank:
-        """The FFT spectra for ``h x w`` cells (built once per size)."""
+        """The FFT spectra for ``h x w`` cells (built once per size; per device inside)."""
         return fft_bank_for(self._fft, self.kernels, self.radius, h, w)
 
-    def matrices(self, h: int, w: int):
-        """Row and column matrices of the separable path for ``h x w`` cells.
+    def matrices(self, h: int, w: int, device="cpu", dtype=torch.float64):
+        """Column and row matrices of the separable path for ``h x w`` cells.
 
         Orientations ``j`` and ``n - j`` (theta and pi - theta) share the column
         kernel and have conjugate row kernels, so for a real cell
         ``Y_{n-j} = conj(Y_j)``: only ``j = 0 .. n // 2`` are computed.
+
+        Returns:
+            ``(cols, rows, pairs)``: ``cols`` ``(U * 2h, h)``, the stacked
+            ``[Cr_u; Ci_u]`` of the column correlations as left products;
+            ``rows`` ``(U, w, 2w)``, ``[Tr_u | Ti_u]`` of the row correlations
+            as right products; ``pairs`` the ``u`` with a partner ``n - u``.
         """
-        if (h, w) in self._mats:
-            return self._mats[(h, w)]
+        return self._cached(("mats", h, w, torch.device(device), dtype), lambda: self._matrices(h, w, device, dtype))
+
+    def _matrices(self, h, w, device, dtype):
         n = self.kernels.shape[0]
         uniq = list(range(n // 2 + 1))
-        rows = []
+        cols, rows = [], []
         for j in uniq:
-            m = correlation_matrix(self.row[j], w)
-            rows += [m.real, m.imag]
-        t = np.concatenate(rows, 1)  # (w, U * 2 * w): [re_0 | im_0 | re_1 | ...]
-        cstack = []
-        for j in uniq:
-            c = correlation_matrix(self.col[j], h).T  # out[y'] = sum_y C[y', y] Y[y]
-            cstack.append(np.concatenate([c.real, c.imag], 0))  # (2h, h)
-        mats = (
-            torch.from_numpy(t),
-            torch.from_numpy(np.stack(cstack)),
-            [j for j in uniq if 0 < j and 2 * j != n],  # orientations with a partner n - j
-        )
-        self._mats[(h, w)] = mats
-        return mats
+            c = correlation_matrix(self.col[j], h).T  # out[y'] = sum_y C[y', y] X[y]
+            cols.append(np.concatenate([c.real, c.imag], 0))  # (2h, h)
+            m = correlation_matrix(self.row[j], w)  # out[x'] = sum_x X[x] M[x, x']
+            rows.append(np.concatenate([m.real, m.imag], 1))  # (w, 2w)
+        return (torch.from_numpy(np.concatenate(cols)).to(device, dtype),
+                torch.from_numpy(np.stack(rows)).to(device, dtype),
+                [j for j in uniq if 0 < j and 2 * j != n])
+
+    def real_factors(self) -> tuple[bool, bool]:
+        """Whether the first unique orientation's column kernel (theta = 0)
+        and the last one's row kernel (theta = 90 deg, even ``n``) are real,
+        so the separable path can skip their imaginary products."""
+        n = self.kernels.shape[0]
+        last = n // 2
+
+        def real(v):
+            return bool(np.abs(v.imag).max() <= 1e-12 * np.abs(v.real).max())
+
+        return real(self.col[0]), n % 2 == 0 and last > 0 and real(self.row[last])
+
+
+def _separable_bytes(u: int, h: int, w: int, itemsize: int) -> int:
+    """Bytes of the separable path's temporaries per cell: the column
+    products (2 per unique orientation), the row products (4 per unique
+    orientation) and the transposed input."""
+    return (6 * u + 1) * h * w * itemsize
 
 
 def _separable_mean_magnitude(cells: torch.Tensor, scale: _GaborScale) -> torch.Tensor:
-    """Separable Gabor filtering as two batched matrix products (GEMM).
+    """Separable Gabor filtering as matrix products (GEMM), column pass first.
 
-    Row pass ``Y = X @ T`` for the unique orientations; column pass
-    ``[Cr; Ci] @ [Yr | Yi]`` as one batched matmul; then the complex parts of
-    orientation ``j`` and of its partner ``n - j`` are recombined.
+    Column pass ``Z = [Cr; Ci]_u @ X`` for every unique orientation ``u`` as
+    one GEMM over the cells laid side by side (``X`` real: half the work of
+    a complex column pass after the row pass); row pass ``P_u = Z_u @ [Tr_u
+    | Ti_u]`` as one batched GEMM whose operand is ``Z`` as it lies (no
+    transposing copy of a full-size intermediate); then the four real
+    products of orientation ``u`` and of its partner ``n - u`` are
+    recombined. Theta = 0 has a real column kernel and theta = 90 deg a real
+    row kernel: their imaginary products are zeros, not computed (a fifth
+    of the row pass). Sub-batches of cells, in two buffers reused across
+    them, bound the temporaries.
     """
     b, _, h, w = cells.shape
     n = scale.kernels.shape[0]
-    t64, c64, pairs = scale.matrices(h, w)
     dtype = torch.float64 if cells.dtype == torch.float64 else torch.float32
-    t, cst = t64.to(dtype), c64.to(dtype)
-    u = cst.shape[0]
+    cst, rst, pairs = scale.matrices(h, w, cells.device, dtype)
+    u = rst.shape[0]
+    per_cell = _separable_bytes(u, h, w, cst.element_size())
+    budget = _SEPARABLE_BUDGET * torch.get_num_threads()
+    most = min(b, batch_size(per_cell, budget))
+    # Autograd cannot follow out= products: then the plain (full) products.
+    grad = torch.is_grad_enabled() and cells.requires_grad
+    bufs = None if grad else (cells.new_empty((u * 2 * h * most * w,), dtype=dtype),
+                              cells.new_empty((u * 2 * h * most * 2 * w,), dtype=dtype))
     out = cells.new_empty((b, n), dtype=dtype)
-    sub = max(1, _FFT_BUDGET // (u * 4 * h * w * 4 * 3))
-    for i in range(0, b, sub):  # sub-batches of cells bound the working set
-        x = cells[i : i + sub, 0].to(dtype)
+    for sl in memory_batches(b, per_cell, budget):
+        x = cells[sl, 0].to(dtype)
         bs = x.shape[0]
-        y = torch.matmul(x, t).reshape(bs, h, u, 2, w).permute(2, 1, 3, 0, 4).reshape(u, h, 2 * bs * w)
-        prod = torch.bmm(cst, y)  # (u, 2h, 2 bs w): [[Cr Yr, Cr Yi], [Ci Yr, Ci Yi]]
-        out[i : i + bs] = _recombined_mean_abs(prod, bs, h, w, n, pairs)
+        xt = x.transpose(0, 1).reshape(h, bs * w)  # (y, [cell, x])
+        if bufs is None:
+            z = torch.mm(cst, xt).view(u, 2 * h * bs, w)  # rows (u, part, y, cell)
+            prod = torch.bmm(z, rst)  # (u, [part, y, cell], [part', x]): C_part X T_part'
+        else:
+            prod = _separable_products_into(xt, cst, rst, scale.real_factors(), bufs, bs, h, w)
+        out[sl] = _recombined_mean_abs(prod, bs, h, w, n, pairs)
     return out
 
 
-def _recombined_mean_abs(prod: torch.Tensor, bs: int, h: int, w: int, n: int, pairs: list) -> torch.Tensor:
-    """``(bs, n)`` mean magnitudes from the column-pass products ``prod``.
+def _separable_products_into(xt, cst, rst, real_factors, bufs, bs, h, w):
+    """The products of :func:`_separable_mean_magnitude` in the buffers
+    ``bufs``, skipping the zero products of the real factors."""
+    col0_real, last_real = real_factors
+    u = rst.shape[0]
+    mid = slice(1, u - 1 if last_real else u)  # the orientations with full products
+    z = bufs[0][: u * 2 * h * bs * w].view(u * 2 * h, bs * w)
+    prod = bufs[1][: u * 2 * h * bs * 2 * w].view(u, 2 * h * bs, 2 * w)
+    if col0_real:  # Ci of theta = 0 is zero: neither computed nor read
+        torch.mm(cst[:h], xt, out=z[:h])
+        torch.mm(cst[2 * h :], xt, out=z[2 * h :])
+    else:
+        torch.mm(cst, xt, out=z)
+    z = z.view(u, 2 * h * bs, w)  # (u, [part, y, cell], x)
+    if col0_real:
+        torch.mm(z[0, : h * bs], rst[0], out=prod[0, : h * bs])
+        prod[0, h * bs :].zero_()
+    else:
+        torch.mm(z[0], rst[0], out=prod[0])
+    if mid.stop > mid.start:
+        torch.bmm(z[mid], rst[mid], out=prod[mid])
+    if last_real and u > 1:  # Ti of theta = 90 deg is zero
+        torch.mm(z[u - 1], rst[u - 1, :, :w], out=prod[u - 1, :, :w])
+        prod[u - 1, :, w:].zero_()
+    return prod
 
-    Orientation ``u`` is ``(Cr Yr - Ci Yi) + i (Ci Yr + Cr Yi)`` and its
-    partner ``n - u`` is ``(Cr Yr + Ci Yi) + i (Ci Yr - Cr Yi)``. On the CPU
+
+def _recombined_mean_abs(prod: torch.Tensor, bs: int, h: int, w: int, n: int, pairs: list) -> torch.Tensor:
+    """``(bs, n)`` mean magnitudes from the separable products ``prod``.
+
+    ``prod`` is ``(U, 2 h bs, 2 w)``: ``prod[u, (p, y, c), (q, x)]`` is
+    ``(C_p X_c T_q)[y, x]`` with ``p, q`` = real, imaginary. Orientation ``u``
+    is ``(Cr X Tr - Ci X Ti) + i (Ci X Tr + Cr X Ti)`` and its partner ``n -
+    u`` is ``(Cr X Tr + Ci X Ti) + i (Ci X Tr - Cr X Ti)``. On the CPU
     (without autograd) one fused pass (:mod:`asas_torch.kernels`); elsewhere
     torch ops (:func:`_recombined_mean_abs_torch`).
     """
     if fused_cpu(prod):
         from asas_torch.kernels import gabor_mean_magnitudes
 
-        return gabor_mean_magnitudes(prod, bs, w, n)
+        return gabor_mean_magnitudes(prod, bs, n)
     return _recombined_mean_abs_torch(prod, bs, h, w, n, pairs)
 
 
 def _recombined_mean_abs_torch(prod: torch.Tensor, bs: int, h: int, w: int, n: int, pairs: list) -> torch.Tensor:
     """Torch ops for :func:`_recombined_mean_abs` (any device, differentiable)."""
     u = prod.shape[0]
-    m = bs * w
-    crr, cri, cir, cii = prod[:, :h, :m], prod[:, :h, m:], prod[:, h:, :m], prod[:, h:, m:]
+    p = prod.view(u, 2, h, bs, 2, w)
+    crr, cri, cir, cii = p[:, 0, :, :, 0], p[:, 0, :, :, 1], p[:, 1, :, :, 0], p[:, 1, :, :, 1]  # (u, h, bs, w)
     out = prod.new_empty((bs, n))
-    out[:, :u] = _mean_abs(crr - cii, cir + cri, bs, h, w).T
+    out[:, :u] = _mean_abs(crr - cii, cir + cri).T
     if pairs:
         # The partners are u = 1 .. len(pairs): slices, not gathers.
         lo, hi = pairs[0], pairs[-1] + 1
-        out[:, n - hi + 1 : n - lo + 1] = _mean_abs(crr[lo:hi] + cii[lo:hi], cir[lo:hi] - cri[lo:hi], bs, h, w).T.flip(1)
+        out[:, n - hi + 1 : n - lo + 1] = _mean_abs(crr[lo:hi] + cii[lo:hi], cir[lo:hi] - cri[lo:hi]).T.flip(1)
     return out
 
 
-def _mean_abs(re: torch.Tensor, im: torch.Tensor, bs: int, h: int, w: int) -> torch.Tensor:
-    """Mean over each cell of ``|re + i im|`` for ``(u, h, bs * w)`` parts -> ``(u, bs)``."""
-    # sqrt(re^2 + im^2) is twice as fast as hypot here; reduce rows first
-    # (contiguous), then each cell's columns.
-    mag = torch.addcmul(re * re, im, im).sqrt_()
-    return mag.sum(1).reshape(-1, bs, w).sum(-1) / float(h * w)
+def _mean_abs(re: torch.Tensor, im: torch.Tensor) -> torch.Tensor:
+    """Mean over each cell of ``|re + i im|`` for ``(u, h, bs, w)`` parts -> ``(u, bs)``."""
+    # sqrt(re^2 + im^2) is twice as fast as hypot here.
+    return torch.addcmul(re * re, im, im).sqrt_().mean(dim=(1, 3))
 
 
 def _gabor_mean_magnitude(cells: torch.Tensor, scale: _GaborScale, conv: str) -> torch.Tensor:
@@ -157,23 +240,20 @@ def _gabor_mean_magnitude(cells: torch.Tensor, scale: _GaborScale, conv: str) ->
     n = scale.kernels.shape[0]
     h, w = cells.shape[-2:]
     path = _path(scale.side, conv)
-    if path == "direct":
-        weight = scale.weight.to(cells.dtype)
-        sub = max(1, _FFT_BUDGET // (2 * n * h * w * 4 * 3))
+    if path == "direct":  # the reference: kornia's filter2d
+        weight = scale.weight(cells.device, cells.dtype)
         parts = []
-        for i in range(0, cells.shape[0], sub):  # sub-batches of cells bound the memory
-            out = correlate_direct(cells[i : i + sub], weight)
+        for sl in memory_batches(cells.shape[0], 2 * n * h * w * cells.element_size() * 3, _BUDGET):
+            out = correlate_direct(cells[sl], weight)
             re, im = out[:, :n], out[:, n:]
             parts.append(torch.addcmul(re * re, im, im).sqrt_().mean(dim=(-2, -1)))
         return torch.cat(parts)
     if path == "separable":
         return _separable_mean_magnitude(cells, scale)
     bank = scale.fft(h, w)
-    per_cell = bank.spectrum.shape[0] * bank.size[0] * bank.size[1] * 8
-    sub = max(1, _FFT_BUDGET // per_cell)
     parts = []
-    for i in range(0, cells.shape[0], sub):  # sub-batches of cells, not single cells
-        resp = correlate_fft(cells[i : i + sub], bank)
+    for sl in memory_batches(cells.shape[0], bank.bytes_per_cell(), _BUDGET):  # sub-batches, not single cells
+        resp = correlate_fft(cells[sl], bank)
         parts.append(resp.abs().mean(dim=(-2, -1)))
     return torch.cat(parts).to(cells.dtype)
 
@@ -204,9 +284,10 @@ def gist(
         wavelength: "4", "8", "16", "2sigma" or "4sigma".
         ri: "none", "local" or "global".
         window: kernel window in multiples of sigma (6).
-        conv: "auto" (direct conv2d for 7x7 kernels, the separable form
-            above), "direct", "fft" or "separable" (row then column pass as
-            two batched matrix products, exact for the isotropic Gabor).
+        conv: "auto" (the fastest measured: "separable" at every scale),
+            "direct" (the reference: ``kornia.filters.filter2d``), "fft" or
+            "separable" (column then row pass as matrix products, exact for
+            the isotropic Gabor).
 
     Returns:
         ``(B, len(scales) * n_orientations)``.
@@ -234,9 +315,10 @@ def gist(
 class GIST(Descriptor):
     """GIST as a module: ``(B, 1, h, w) -> (B, 32)``.
 
-    The Gabor kernels are built once (``kernels_real``/``kernels_imag``
-    buffers, zero-padded to the largest window) and their FFT spectra cached
-    per cell size.
+    The Gabor kernels are built once in float64 (:attr:`kernels`); the
+    tensors each path computes with are derived from them per (device, dtype,
+    cell size) and cached, so the module computes on its input's device (it
+    registers no buffers: it has nothing to move or save).
 
     Example:
         >>> GIST(wavelength="2sigma", ri="local")(torch.rand(2, 1, 50, 50)).shape
@@ -268,17 +350,19 @@ class GIST(Descriptor):
         self.window, self.conv = float(window), conv
         self.out_dim = len(self.scales) * n_orientations
         self._bank = [_GaborScale(k) for k in gabor_bank(self.scales, n_orientations, self.wavelength, self.window)]
-        side = max(s.side for s in self._bank)
-        stack = np.zeros((self.out_dim, side, side), dtype=np.complex128)
-        for i, s in enumerate(self._bank):
-            o = (side - s.side) // 2
-            stack[i * n_orientations : (i + 1) * n_orientations, o : o + s.side, o : o + s.side] = s.kernels
-        self.register_buffer("kernels_real", torch.from_numpy(stack.real.astype(np.float32)), persistent=False)
-        self.register_buffer("kernels_imag", torch.from_numpy(stack.imag.astype(np.float32)), persistent=False)
-
     @property
     def min_size(self) -> int:
         return max(s.side for s in self._bank)
+
+    @property
+    def kernels(self) -> torch.Tensor:
+        """The complex128 bank ``(out_dim, k, k)``, each scale zero-padded to the largest window."""
+        side = self.min_size
+        stack = np.zeros((self.out_dim, side, side), dtype=np.complex128)
+        for i, s in enumerate(self._bank):
+            o = (side - s.side) // 2
+            stack[i * self.n_orientations : (i + 1) * self.n_orientations, o : o + s.side, o : o + s.side] = s.kernels
+        return torch.from_numpy(stack)
 
     @property
     def config(self):
@@ -298,9 +382,7 @@ class GIST(Descriptor):
                     _bank=self._bank)
 
     def _describe_dense(self, images, cell_size):
-        from .dense import dense_gist
-
-        return dense_gist(images, self._bank, cell_size, self.ri, self.conv)
+        return dense_gist(images, self._bank, self.conv == "direct", cell_size, self.ri)
 
     def _repr_fields(self):
         return dict(scales=self.scales, n_orientations=self.n_orientations, wavelength=self.wavelength,

@@ -9,16 +9,25 @@ from __future__ import annotations
 
 import torch
 
-from ._base import Descriptor
 from asas_torch.kernels import fused_cpu
 
+from ._base import Descriptor
 from ._checks import NotFittedError, check_cells, check_option, check_scales
-from .filters import MR8_SUPPORT, FFTBank, correlate_direct, correlate_fft, correlate_fft_packed, fft_bank_for, mr8_bank
+from .batching import batch_size, memory_batches
+from .dense import dense_textons
+from .filters import (MR8_SUPPORT, FFTBank, correlate_direct, correlate_fft, correlate_fft_packed, fft_bank_for,
+                      fft_work, mr8_bank)
 
 __all__ = ["MR8", "mr8_responses", "TextonDictionary", "Textons", "texton_histogram"]
 
 _FFT_BUDGET = 6 * 2**20  # measured: 6-8 MB (4-5 cells of 50x50) beat 12 MB and up by ~10%
-_HIST_SUB_BATCH = 128
+#: The fused CPU path, per thread: products of about 2 cells of 50x50 (1.5
+#: MB each), in two buffers reused across sub-batches (measured 1.3x faster
+#: per cell, one thread, than fresh 4-cell blocks; 1 cell 1.2x, 4 cells 1.0x).
+_FUSED_BUDGET = 3 * 2**20
+#: The torch path (other devices, autograd) keeps all responses and
+#: distances of a sub-batch: about 130 cells of 50x50 in float32.
+_TORCH_BUDGET = 256 * 2**20
 
 
 class MR8:
@@ -36,8 +45,15 @@ class MR8:
         self.support = support
         self.kernels = mr8_bank(self.scales, n_orientations, support)
         self.radius = support // 2
-        self.weight = torch.from_numpy(self.kernels[:, None])  # float64; cast per call
         self._fft = {}
+        self._weight = {}
+
+    def weight(self, device, dtype) -> torch.Tensor:
+        """The bank as a ``(38, 1, k, k)`` conv weight on ``device`` (built once per device and dtype)."""
+        key = (torch.device(device), dtype)
+        if key not in self._weight:
+            self._weight[key] = torch.from_numpy(self.kernels[:, None]).to(key[0], dtype)
+        return self._weight[key]
 
     def bank(self, h: int, w: int) -> FFTBank:
         return fft_bank_for(self._fft, self.kernels, self.radius, h, w)
@@ -62,14 +78,11 @@ def mr8_responses(cells: torch.Tensor, bank: MR8, conv: str = "auto") -> torch.T
     check_option("conv", conv, ("auto", "fft", "direct"))
     h, w = cells.shape[-2:]
     if conv == "direct":
-        return bank.reduce(correlate_direct(cells, bank.weight.to(cells.dtype)))
+        return bank.reduce(correlate_direct(cells, bank.weight(cells.device, cells.dtype)))
     fb = bank.bank(h, w)
-    per_cell = fb.spectrum.shape[0] * fb.size[0] * fb.size[1] * 8
-    sub = max(1, _FFT_BUDGET // per_cell)
     parts = []
-    for i in range(0, cells.shape[0], sub):  # sub-batches of cells, not single cells
-        resp = correlate_fft(cells[i : i + sub], fb)
-        parts.append(bank.reduce(resp))
+    for sl in memory_batches(cells.shape[0], fb.bytes_per_cell(), _FFT_BUDGET):  # sub-batches, not single cells
+        parts.append(bank.reduce(correlate_fft(cells[sl], fb)))
     return torch.cat(parts).to(cells.dtype)
 
 
@@ -108,14 +121,15 @@ class TextonDictionary:
         if n < self.n_textons:
             raise ValueError(f"TextonDictionary.fit: {n} samples for {self.n_textons} textons; need at least as many")
         gen = torch.Generator().manual_seed(int(self.seed))
-        centers = x[torch.randint(n, (1,), generator=gen)]
+        centers = x[torch.randint(n, (1,), generator=gen).to(x.device)]
         closest = self._sqdist(x, centers)[:, 0]
         for _ in range(1, self.n_textons):  # k-means++: k draws, each vectorised over all samples
             weights = closest if float(closest.sum()) > 0 else torch.ones_like(closest)
             # Draw proportional to D^2 by inverting the cumulative sum
             # (torch.multinomial is limited to 2^24 categories).
             cum = torch.cumsum(weights, 0)
-            pick = torch.searchsorted(cum, torch.rand(1, generator=gen, dtype=cum.dtype) * cum[-1]).clamp_(max=n - 1)
+            draw = torch.rand(1, generator=gen, dtype=cum.dtype).to(cum.device)
+            pick = torch.searchsorted(cum, draw * cum[-1]).clamp_(max=n - 1)
             nxt = x[pick]
             centers = torch.cat([centers, nxt])
             closest = torch.minimum(closest, self._sqdist(x, nxt)[:, 0])
@@ -139,7 +153,7 @@ class TextonDictionary:
         """Index of the nearest texton for each row of ``x (N, D)``."""
         if not hasattr(self, "centers_"):
             raise NotFittedError("TextonDictionary.predict: call fit first")
-        return self._sqdist(x.to(torch.float32), self.centers_).argmin(1)
+        return self._sqdist(x.to(torch.float32), self.centers_.to(x.device)).argmin(1)
 
 
 def texton_histogram(responses: torch.Tensor, textons: torch.Tensor) -> torch.Tensor:
@@ -201,9 +215,10 @@ class Textons(Descriptor):
         self.scales = self.mr8.scales
         self.out_dim = n_textons
         n_resp = 2 + 2 * len(self.scales)
-        # The bank as a (non-persistent) buffer so the module shows the exact
-        # kernels; the FFT spectra derived from it are cached per cell size.
-        self.register_buffer("mr8_kernels", torch.from_numpy(self.mr8.kernels).float(), persistent=False)
+        # The dictionary is the one buffer (it moves with .to(device) and is
+        # saved with a library); the bank's float64 kernels stay in self.mr8,
+        # and the tensors computed from them (FFT spectra, conv weights) are
+        # cached per device, dtype and cell size.
         self.register_buffer("textons", torch.zeros(n_textons, n_resp))
         self.register_buffer("fitted", torch.tensor(False))
 
@@ -243,7 +258,7 @@ class Textons(Descriptor):
             for i in range(0, cells.shape[0], self.chunk_size):
                 chunk = cells[i : i + self.chunk_size]
                 resp = mr8_responses(chunk, self.mr8).flatten(2)  # (b, 8, hw)
-                pick = torch.rand(chunk.shape[0], hw, generator=gen).argsort(1)[:, :p]
+                pick = torch.rand(chunk.shape[0], hw, generator=gen).argsort(1)[:, :p].to(resp.device)
                 rows.append(torch.gather(resp, 2, pick[:, None].expand(-1, resp.shape[1], -1)).transpose(1, 2))
         return torch.cat(rows).reshape(-1, rows[0].shape[-1]).to(torch.float32)
 
@@ -272,10 +287,12 @@ class Textons(Descriptor):
             return self._describe_fused(cells)
         # Sub-batches: the responses (8 per pixel) and the pixel-to-texton
         # distances (k per pixel) of a whole 2,048-cell chunk would take ~0.8 GB.
+        h, w = cells.shape[-2:]
+        per_cell = (8 + self.n_textons) * h * w * cells.element_size() + self.mr8.bank(h, w).bytes_per_cell()
         parts = []
-        for i in range(0, cells.shape[0], _HIST_SUB_BATCH):
-            resp = mr8_responses(cells[i : i + _HIST_SUB_BATCH], self.mr8)
-            parts.append(texton_histogram(resp, self.textons.to(resp.dtype)))
+        for sl in memory_batches(cells.shape[0], per_cell, _TORCH_BUDGET):
+            resp = mr8_responses(cells[sl], self.mr8)
+            parts.append(texton_histogram(resp, self.textons.to(resp.device, resp.dtype)))
         return torch.cat(parts)
 
     def _describe_fused(self, cells):
@@ -287,15 +304,17 @@ class Textons(Descriptor):
 
         h, w = cells.shape[-2:]
         fb = self.mr8.bank(h, w)
-        sub = max(1, _FFT_BUDGET // (fb.spectrum.shape[0] * fb.size[0] * fb.size[1] * 8))
         n_oriented = 2 * len(self.scales) * self.mr8.n_orientations
         dtype = torch.float64 if cells.dtype == torch.float64 else torch.float32
         hist = torch.empty((cells.shape[0], self.n_textons), dtype=dtype)  # one buffer (see mr8_texton_histograms)
-        for i in range(0, cells.shape[0], sub):
-            packed, rows = correlate_fft_packed(cells[i : i + sub], fb)
-            mr8_texton_histograms(packed, rows, slice(0, w), n_oriented, self.mr8.n_orientations, self.textons,
-                                  out=hist[i : i + sub])
-            del packed  # before the next sub-batch allocates its own
+        double = dtype == torch.float64
+        per_cell = fb.bytes_per_cell(double)
+        budget = _FUSED_BUDGET * torch.get_num_threads()
+        work = fft_work(fb, min(cells.shape[0], batch_size(per_cell, budget)), "cpu", double)
+        for sl in memory_batches(cells.shape[0], per_cell, budget):
+            packed, rows, cols = correlate_fft_packed(cells[sl], fb, work=work)
+            mr8_texton_histograms(packed, rows, cols, n_oriented, self.mr8.n_orientations, self.textons,
+                                  out=hist[sl])
         return hist.to(cells.dtype)
 
     def describe_image(self, images, cell_size):
@@ -303,8 +322,6 @@ class Textons(Descriptor):
         return super().describe_image(images, cell_size)
 
     def _describe_dense(self, images, cell_size):
-        from .dense import dense_textons
-
         return dense_textons(images, self.mr8, self.textons, cell_size)
 
     def _repr_fields(self):

@@ -131,7 +131,7 @@ def mr8_texton_histograms(packed: torch.Tensor, rows: slice, cols: slice, n_orie
         packed, rows, cols = packed.transpose(-1, -2), cols, rows
     raw = torch.view_as_real(packed.contiguous()).numpy()
     h, w = rows.stop - rows.start, cols.stop - cols.start
-    t = textons.detach().to(torch.float64 if raw.dtype == np.float64 else torch.float32).contiguous().numpy()
+    t = textons.detach().to("cpu", torch.float64 if raw.dtype == np.float64 else torch.float32).contiguous().numpy()
     half_sq = (0.5 * (t * t).sum(1)).astype(t.dtype)
     if n_oriented % 2:
         raise ValueError(f"mr8_texton_histograms: expected an even number of oriented filters, got {n_oriented}")
