@@ -94,9 +94,6 @@ class DescriptorConfig:
     textons_pixels_per_cell: int = 100
     textons_scales: list[float] = field(default_factory=lambda: [1.0, 2.0, 4.0])
     seed: int = 0
-    #: "cell": filter every cell on its own; "dense": filter whole images once
-    #: and pool per cell. Library and queries must use the same mode.
-    mode: Literal["cell", "dense"] = "cell"
     #: Cells per batch on the hot path (bounds memory at any archive size).
     chunk_size: int = 2048
     #: HOG magnitude per scale: "mean" divides each scale's 8 bins by its

@@ -20,7 +20,6 @@ descriptor:
   textons_pixels_per_cell: 100
   textons_scales: [1.0, 2.0, 4.0]
   seed: 0
-  mode: cell
   chunk_size: 2048
   hog_magnitude: mean
   conv: auto

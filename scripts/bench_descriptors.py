@@ -12,13 +12,12 @@ descriptor and reports peak RSS (memory bounded by the chunk, not the
 archive); every row also gives the achieved GFLOP/s and the fraction of the
 machine's ceiling that bounds the stage (GEMM peak and memory bandwidth
 measured in the same run, cost model in ``scripts/ceiling.py``, as on
-``docs/performance.md``); ``--dense`` compares dense whole-image filtering with per-cell
-filtering; ``--conv-sweep`` times direct / FFT / separable Gabor paths per
+``docs/performance.md``); ``--conv-sweep`` times direct / FFT / separable Gabor paths per
 scale (the measurement behind ``conv="auto"``).
 
 Usage:
     python scripts/bench_descriptors.py --quick            # < 1 minute
-    python scripts/bench_descriptors.py                    # 100,000 cells, dense, conv sweep
+    python scripts/bench_descriptors.py                    # 100,000 cells, conv sweep
     python scripts/bench_descriptors.py --stream 1000000 --descriptors hog
     python scripts/bench_descriptors.py --quick --json out.json
 
@@ -251,35 +250,8 @@ def run_peers(names, n_peer: dict, cell_size: int) -> dict:
 
 
 # --------------------------------------------------------------------------
-# Dense vs per-cell, and the Gabor conv-path sweep
+# The Gabor conv-path sweep
 # --------------------------------------------------------------------------
-
-
-def run_dense(names, shape, cell_size: int, reps: int = 1) -> list[dict]:
-    import torch
-
-    from asas_torch.descriptors import build_descriptor
-
-    img = synthetic_cells(1, max(shape), seed=3)[:, :, : shape[0], : shape[1]].contiguous()
-    n_cells = (shape[0] // cell_size) * (shape[1] // cell_size)
-    rows = []
-    for name in names:
-        if name == "hog":
-            continue  # HOG's describe_image always tiles (per-cell resize)
-        res = {"descriptor": name, "image": f"{shape[0]}x{shape[1]}", "cells": n_cells}
-        for mode in ("cell", "dense"):
-            d = build_descriptor({"name": name, "mode": mode})
-            if name == "textons":
-                d.fit(synthetic_cells(64, cell_size, seed=4))
-            with torch.no_grad():
-                d.describe_image(img, cell_size)  # warm-up (FFT spectra for this size)
-                t0 = time.perf_counter()
-                for _ in range(reps):
-                    d.describe_image(img, cell_size)
-                res[f"{mode}_cells_per_s"] = reps * n_cells / (time.perf_counter() - t0)
-        res["dense_speedup"] = res["dense_cells_per_s"] / res["cell_cells_per_s"]
-        rows.append(res)
-    return rows
 
 
 def run_conv_sweep(n: int, cell_size: int) -> list[dict]:
@@ -328,7 +300,6 @@ def main(argv=None) -> int:
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
     p.add_argument("--descriptors", default="hog,gist,textons")
     p.add_argument("--stream", type=int, default=0, metavar="N", help="also stream N cells per descriptor and report peak RSS")
-    p.add_argument("--dense", action="store_true", help="compare dense and per-cell whole-image filtering (on by default in full mode)")
     p.add_argument("--conv-sweep", action="store_true", help="time Gabor conv paths per scale (on by default in full mode)")
     p.add_argument("--json", metavar="PATH", help="also write the results as JSON")
     p.add_argument("--worker", help=argparse.SUPPRESS)
@@ -425,15 +396,6 @@ def main(argv=None) -> int:
         print("| descriptor | cells | cells/s | peak RSS MB |\n|---|---:|---:|---:|")
         for s in stream_rows:
             print(f"| {s['descriptor']} | {_fmt(s['cells'])} | {_fmt(s['cells_per_s'])} | {_fmt(s['peak_rss_mb'])} |")
-
-    if args.dense or not quick:
-        shape = (300, 500) if quick else (720, 1280)
-        dense = run_dense(names, shape, args.cell_size)
-        result["dense"] = dense
-        print(f"\n## Whole image {shape[0]}x{shape[1]}: per-cell vs dense filtering\n")
-        print("| descriptor | cells | per-cell cells/s | dense cells/s | dense speed-up |\n|---|---:|---:|---:|---:|")
-        for r in dense:
-            print(f"| {r['descriptor']} | {r['cells']} | {_fmt(r['cell_cells_per_s'])} | {_fmt(r['dense_cells_per_s'])} | {_fmt(r['dense_speedup'], 1)}x |")
 
     if args.conv_sweep or not quick:
         sweep = run_conv_sweep(128 if quick else 1024, args.cell_size)

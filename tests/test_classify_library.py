@@ -156,3 +156,51 @@ def test_classifier_fitted_before_an_add_is_unchanged():
     lib.add(torch.randn(6, 32), torch.tensor([0, 1, 2, 0, 1, 2]), torch.rand(6))  # evicts 6 rows
     after = clf.kneighbors(q)
     assert torch.equal(before[0], after[0]) and torch.equal(before[1], after[1])
+
+
+def _old_format_file(tmp_path, mode):
+    """A library as written before issue 13 removed dense mode: its
+    descriptor config carries ``mode`` (set after construction, as the old
+    code stored it)."""
+    lib = _lib()
+    lib.descriptor_config = {**lib.descriptor_config, "mode": mode}
+    return lib, lib.save(tmp_path / f"old_{mode}.pt")
+
+
+def test_old_library_with_cell_mode_loads_and_predicts_the_same(tmp_path):
+    from asas_torch.classify.classifier import descriptor_for
+
+    lib, path = _old_format_file(tmp_path, "cell")
+    assert torch.load(path, weights_only=False)["descriptor_config"]["mode"] == "cell"
+    back = TerrainLibrary.load(path, descriptor_config={"name": "hog", "ri": "local", "normalize": "none"})
+    assert "mode" not in back.descriptor_config
+    assert back.descriptor_config == {"name": "hog", "ri": "local", "normalize": "none"}
+    q = torch.randn(40, 32, generator=torch.Generator().manual_seed(3))
+    qi = torch.rand(40, generator=torch.Generator().manual_seed(4))
+    a, b = TerrainClassifier(_lib(), k=5).predict(q, qi), TerrainClassifier(back, k=5).predict(q, qi)
+    assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
+    cells = torch.rand(3, 1, 50, 50, generator=torch.Generator().manual_seed(5))
+    assert torch.equal(descriptor_for(back)(cells), descriptor_for(_lib())(cells))
+
+
+def test_old_library_with_dense_mode_is_refused_naming_the_field(tmp_path):
+    _, path = _old_format_file(tmp_path, "dense")
+    with pytest.raises(LibraryError, match=r"old_dense\.pt: descriptor_config\.mode='dense'.*removed.*rebuild"):
+        TerrainLibrary.load(path)
+    with pytest.raises(LibraryError, match=r"descriptor_config\.mode='dense'"):
+        TerrainLibrary(torch.zeros(1, 2), [0], [0.5], ["a"], descriptor_config={"name": "gist", "mode": "dense"})
+
+
+@pytest.mark.parametrize("name", ["hog", "gist", "textons"])
+def test_shipped_libraries_store_cell_mode_and_load(name):
+    from pathlib import Path
+
+    from asas_torch.classify.classifier import descriptor_for
+
+    path = Path(__file__).resolve().parents[1] / "checkpoints" / f"{name}.pt"
+    # The shipped files predate the removal and are not re-saved (checksums).
+    assert torch.load(path, weights_only=False)["descriptor_config"]["mode"] == "cell"
+    lib = TerrainLibrary.load(path)
+    assert "mode" not in lib.descriptor_config
+    cells = torch.rand(2, 1, 50, 50, generator=torch.Generator().manual_seed(6))
+    assert descriptor_for(lib)(cells).shape == (2, lib.dim)

@@ -66,10 +66,10 @@ class TestGISTDevice:
         for i, c in enumerate(cells64[:, 0].numpy()):  # float64 equals scipy.ndimage to rounding
             np.testing.assert_allclose(d64[i].numpy(), ref_gist(c), rtol=1e-10)
 
-    def test_dense_mode(self, device):
+    def test_describe_image(self, device):
         img = torch.from_numpy(textured_cells(1, size=120, seed=12))[:, None][..., :100, :]
-        cpu = GIST(mode="dense").describe_image(img, 50)
-        out = GIST(mode="dense").to(dev(device)).describe_image(put(img, device), 50)
+        cpu = GIST().describe_image(img, 50)
+        out = GIST().to(dev(device)).describe_image(put(img, device), 50)
         assert out.device == dev(device) and out.shape == (1, 2, 2, 32)
         torch.testing.assert_close(out.detach().cpu(), cpu, rtol=1e-9, atol=1e-12)
 
@@ -101,9 +101,9 @@ class TestTextonsDevice:
         # differ between devices only by rounding
         torch.testing.assert_close(t.textons.cpu(), textons.textons, rtol=1e-4, atol=1e-6)
 
-    def test_dense_mode(self, device, textons):
+    def test_describe_image(self, device, textons):
         img = torch.from_numpy(textured_cells(1, size=110, seed=13))[:, None][..., :100, :]
-        cpu = Textons(n_textons=8, mode="dense")
+        cpu = Textons(n_textons=8)
         cpu.load_state_dict(textons.state_dict())
         ref = cpu.describe_image(img, 50)
         out = cpu.to(dev(device)).describe_image(put(img, device), 50)

@@ -78,22 +78,22 @@ class TestGISTReference:
 
 
 class TestCorrelatePaths:
-    """kornia's filter2d (the reference path), one conv2d and the FFT agree
-    with scipy.ndimage's mirror-border correlation."""
+    """kornia's filter2d (the reference path) and the FFT agree with
+    scipy.ndimage's mirror-border correlation."""
 
-    def test_filter2d_conv2d_fft_equal_ndimage(self):
-        from asas_torch.descriptors.filters import FFTBank, correlate_conv2d, correlate_direct, correlate_fft, mr8_bank
+    def test_filter2d_fft_equal_ndimage(self):
+        from asas_torch.descriptors.filters import FFTBank, correlate_direct, correlate_fft, mr8_bank
 
         cells = textured_cells(2, seed=6)[:, :30, :40]
         x = torch.from_numpy(cells)[:, None]  # float64
         g = gabor_bank((2.0,), 4, "2sigma")[0]  # complex 13x13
         for bank in (np.concatenate([g.real, g.imag]), mr8_bank((1.0,), 2, 25)):
             w = torch.from_numpy(bank[:, None])
-            kornia_out, conv_out = correlate_direct(x, w), correlate_conv2d(x, w)
+            kornia_out = correlate_direct(x, w)
             r = bank.shape[-1] // 2
             fft_out = correlate_fft(x, FFTBank(bank, (30 + 2 * r, 40 + 2 * r)))
             ref = np.stack([[ndi.correlate(c, k, mode="mirror") for k in bank] for c in cells])
-            for out in (kornia_out, conv_out, fft_out):
+            for out in (kornia_out, fft_out):
                 assert out.shape == ref.shape and out.dtype == torch.float64
                 np.testing.assert_allclose(out.numpy(), ref, atol=1e-12)
 

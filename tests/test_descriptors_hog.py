@@ -190,7 +190,7 @@ class TestHOGKernel:
 
     @pytest.mark.parametrize("size, scales", [(50, (1, 2, 4, 6)), (33, (2, 4)), (20, (0.5, 1, 1.5, 2))])
     def test_banded_rows_equal_the_row_products(self, size, scales):
-        # The row pass done in the kernel (banded) against the dense row
+        # The row pass done in the kernel (banded) against the full-matrix row
         # products, then the same binning: equal to rounding.
         from asas_torch.descriptors.hog import _resize_plan
         from asas_torch.kernels import banded_rows_apply, hog_histograms, hog_histograms_banded

@@ -1,9 +1,8 @@
-"""Registry, streaming, batch independence, bad input and dense mode for all descriptors."""
+"""Registry, streaming, batch independence, bad input and whole-image description for all descriptors."""
 
 import numpy as np
 import pytest
 import torch
-from scipy.signal import fftconvolve
 
 from asas_torch.config import ConfigError, DescriptorConfig
 from asas_torch.descriptors import (
@@ -15,7 +14,6 @@ from asas_torch.descriptors import (
     describe,
     tile_cells,
 )
-from asas_torch.descriptors.filters import gabor_bank, mr8_bank
 
 
 def textured(n, size=50, seed=0):
@@ -142,7 +140,7 @@ class TestBadInput:
         assert issubclass(DescriptorInputError, ValueError)
 
 
-class TestDense:
+class TestDescribeImage:
     def test_tile_cells_order(self):
         img = torch.arange(2 * 4 * 6, dtype=torch.float32).reshape(2, 1, 4, 6)
         cells, (rows, cols) = tile_cells(img, 2)
@@ -158,44 +156,13 @@ class TestDense:
         assert out.shape == (1, 2, 3, d.out_dim)
         assert torch.allclose(out.reshape(-1, d.out_dim), d(cells), rtol=1e-5, atol=1e-7)
 
-    def test_dense_gist_matches_reference(self):
-        # 170 x 330 px: 3 x 6 full cells of 50, a partial strip at the right and
-        # bottom (real neighbours of the last cells), and several halo tiles.
-        img = textured(1, size=330, seed=3)[:, :, :170]
-        d = GIST(ri="none", mode="dense")
-        ours = d.describe_image(img, 50)[0].numpy()  # (3, 6, 32)
-        assert ours.shape == (3, 6, 32)
-        im = img[0, 0].double().numpy()
-        for s_i, bank in enumerate(gabor_bank((1.0, 2.0, 4.0, 6.0), 8, "2sigma")):
-            r = bank.shape[-1] // 2
-            padded = np.pad(im, r, mode="reflect")
-            for j, k in enumerate(bank):
-                mag = np.abs(fftconvolve(padded, k[::-1, ::-1], mode="valid"))[:150, :300]
-                ref = mag.reshape(3, 50, 6, 50).mean(axis=(1, 3))
-                np.testing.assert_allclose(ours[:, :, s_i * 8 + j], ref, rtol=1e-4)
-        # dense differs from per-cell filtering at cell borders
-        per_cell = GIST(ri="none").describe_image(img, 50)[0].numpy()
-        assert np.abs(per_cell - ours).max() > 1e-4
-
-    def test_dense_textons_matches_reference(self, descriptors):
-        t = descriptors["textons"]
-        dense = Textons(n_textons=8, mode="dense")
-        dense.load_state_dict(t.state_dict())
-        img = textured(1, size=260, seed=4)[:, :, :110]  # 2 x 5 cells, two halo tiles
-        ours = dense.describe_image(img.double(), 50)[0].numpy()
-        assert ours.shape == (2, 5, 8)
-        im = img[0, 0].double().numpy()
-        bank = mr8_bank()
-        padded = np.pad(im, 24, mode="reflect")
-        resp = np.stack([fftconvolve(padded, k[::-1, ::-1], mode="valid") for k in bank])
-        hh, ww = im.shape
-        mr = np.concatenate(
-            [resp[36:38], np.abs(resp[:18]).reshape(3, 6, hh, ww).max(1), np.abs(resp[18:36]).reshape(3, 6, hh, ww).max(1)]
-        )
-        c = t.textons.double().numpy()
-        label = np.linalg.norm(mr.reshape(8, -1).T[:, None] - c[None], axis=-1).argmin(1).reshape(hh, ww)
-        for i in range(2):
-            for j in range(5):
-                blk = label[50 * i : 50 * (i + 1), 50 * j : 50 * (j + 1)]
-                np.testing.assert_allclose(ours[i, j], np.bincount(blk.ravel(), minlength=8) / 2500, atol=1e-12)
-        assert np.allclose(ours.sum(-1), 1)
+    @pytest.mark.parametrize("name", ["hog", "gist", "textons"])
+    def test_mode_field_removed(self, name):
+        # Issue 13 removed the whole-image mode: neither the module nor the
+        # config takes a mode any more, and the config error names the field.
+        cls = {"hog": HOG, "gist": GIST, "textons": Textons}[name]
+        with pytest.raises(TypeError, match="mode"):
+            cls(mode="cell")
+        with pytest.raises(ConfigError, match="mode"):
+            build_descriptor({"name": name, "mode": "cell"})
+        assert "mode" not in DescriptorConfig.__dataclass_fields__

@@ -36,7 +36,8 @@ import numpy as np
 import torch
 from torch import nn
 
-__all__ = ["LibraryError", "KLargerThanLibraryWarning", "TerrainLibrary", "FORMAT", "FORMAT_VERSION", "file_sha256"]
+__all__ = ["LibraryError", "KLargerThanLibraryWarning", "TerrainLibrary", "FORMAT", "FORMAT_VERSION", "file_sha256",
+           "migrate_descriptor_config"]
 
 FORMAT = "asas-terrain-library"
 FORMAT_VERSION = 2
@@ -72,6 +73,31 @@ def _config_dict(config: Any) -> dict | None:
     if dataclasses.is_dataclass(config):
         return dataclasses.asdict(config)
     raise ValueError(f"descriptor_config: expected a dataclass or dict, got {type(config).__name__}")
+
+
+def migrate_descriptor_config(cfg: dict | None, where: str = "library") -> dict | None:
+    """A stored descriptor config in today's fields (the one migration of them).
+
+    ``mode`` ("cell" or "dense") was removed with dense mode (issue 13,
+    ``docs/descriptors.md``, "Whole images: per-cell only"). Every library written
+    before then stores ``mode: "cell"``, which is what a descriptor does now:
+    the field is dropped. Any other value names features no descriptor can
+    compute any more, so the library is refused.
+
+    Raises:
+        LibraryError: ``mode`` is anything but ``"cell"``.
+    """
+    if not cfg or "mode" not in cfg:
+        return cfg
+    cfg = dict(cfg)
+    mode = cfg.pop("mode")
+    if mode != "cell":
+        raise LibraryError(
+            f"{where}: descriptor_config.mode={mode!r}: dense mode was removed (issue 13; see "
+            f"docs/descriptors.md), only per-cell ('cell') libraries can be read; rebuild the library "
+            f"with `asas library build`"
+        )
+    return cfg
 
 
 #: Descriptor fields that change no descriptor value (only speed / batching).
@@ -162,7 +188,7 @@ class TerrainLibrary(nn.Module):
             raise ValueError(f"TerrainLibrary: {g.shape[0]} group ids for {d.shape[0]} descriptors")
         self.register_buffer("groups", g, persistent=True)
         self.preprocess_config = _config_dict(preprocess_config)
-        self.descriptor_config = _config_dict(descriptor_config)
+        self.descriptor_config = migrate_descriptor_config(_config_dict(descriptor_config), "TerrainLibrary")
         self.descriptor_state = {k: v.detach().clone() for k, v in (descriptor_state or {}).items()}
         self.reference_mean = None if reference_mean is None else float(reference_mean)
         self.provenance = dict(provenance or {})
@@ -403,7 +429,7 @@ class TerrainLibrary(nn.Module):
             data["labels"],
             data["intensities"],
             data["classes"],
-            descriptor_config=data.get("descriptor_config"),
+            descriptor_config=migrate_descriptor_config(data.get("descriptor_config"), str(path)),
             descriptor_state=data.get("descriptor_state") or {},
             reference_mean=data.get("reference_mean"),
             provenance=data.get("provenance") or {},

@@ -5,11 +5,9 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ._checks import check_cells, check_option
+from ._checks import check_cells
 
-__all__ = ["Descriptor", "MODES", "tile_cells"]
-
-MODES = ("cell", "dense")
+__all__ = ["Descriptor", "tile_cells"]
 
 
 def tile_cells(images: torch.Tensor, cell_size: int) -> tuple[torch.Tensor, tuple[int, int]]:
@@ -37,11 +35,6 @@ class Descriptor(nn.Module):
 
     name = "descriptor"
 
-    def __init__(self, mode: str = "cell"):
-        super().__init__()
-        check_option("mode", mode, MODES)
-        self.mode = mode
-
     @property
     def min_size(self) -> int:  # the largest filter support
         return 1
@@ -63,10 +56,10 @@ class Descriptor(nn.Module):
     def describe_image(self, images: torch.Tensor, cell_size: int) -> torch.Tensor:
         """Descriptors of every full cell of whole images.
 
-        With ``mode == "cell"`` the images are tiled and each cell filtered on
-        its own (the same numbers as :meth:`forward` on pre-cut cells); with
-        ``mode == "dense"`` (GIST, Textons) each image is filtered once and the
-        responses pooled per cell. Partial cells at the right/bottom are dropped.
+        The images are tiled and each cell filtered on its own: the same
+        numbers as :meth:`forward` on the pre-cut cells, so whole images can be
+        queried against a library of cells. Partial cells at the right/bottom
+        are dropped.
 
         Args:
             images: ``(N, 1, H, W)`` float images.
@@ -78,8 +71,6 @@ class Descriptor(nn.Module):
         if isinstance(cell_size, bool) or not isinstance(cell_size, int) or cell_size < 1:
             raise ValueError(f"cell_size: expected a positive integer, got {cell_size!r}")
         images = check_cells(images, max(cell_size, self.min_size), f"{type(self).__name__}.describe_image")
-        if self.mode == "dense" and hasattr(self, "_describe_dense"):
-            return self._describe_dense(images, cell_size)
         cells, (rows, cols) = tile_cells(images, cell_size)
         return self(cells).reshape(images.shape[0], rows, cols, self.out_dim)
 

@@ -1,4 +1,4 @@
-"""Sub-batches of cells sized by a memory budget (GIST, Textons, dense tiles).
+"""Sub-batches of cells sized by a memory budget (GIST, Textons).
 
 A descriptor's filtering makes temporaries whose size grows with the number
 of cells filtered at once (FFT spectra, row/column products). Filtering a
@@ -33,7 +33,7 @@ def memory_batches(n: int, bytes_per_item: int, budget: int = DEFAULT_BUDGET) ->
     """Consecutive slices covering ``range(n)``, each within ``budget`` bytes.
 
     Args:
-        n: number of items (cells, tiles).
+        n: number of items (cells).
         bytes_per_item: temporaries one item costs.
         budget: bytes per sub-batch (one item even if it alone is larger).
 

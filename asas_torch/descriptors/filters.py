@@ -35,20 +35,13 @@ __all__ = [
     "mr8_bank",
     "MR8_SUPPORT",
     "correlate_direct",
-    "correlate_conv2d",
     "correlate_fft",
     "correlate_fft_packed",
     "fft_work",
     "fft_bank_for",
     "FFTBank",
     "fft_size",
-    "DIRECT_MAX_KERNEL",
 ]
-
-#: Largest Gabor kernel side that dense mode filters with one ``conv2d``
-#: over the whole image (larger ones: FFT over halo tiles). Per cell,
-#: ``conv="auto"`` is separable at every scale (see ``gist._path``).
-DIRECT_MAX_KERNEL = 7
 
 #: Side of the MR8 kernels (Varma & Zisserman's 49x49 support).
 MR8_SUPPORT = 49
@@ -229,23 +222,13 @@ def correlate_direct(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
 
     The torch reference path: ``kornia.filters.filter2d`` (``border_type=
     "reflect"``, correlation), with the ``K`` kernels as kornia's per-sample
-    kernels over a ``(K, B, h, w)`` view of the cells. Faster for many kernels
-    on one channel is :func:`correlate_conv2d` (one ``conv2d`` with ``K``
-    output channels; kornia's depthwise form measured 2.7x slower for GIST's
-    16 7x7 kernels); the tests check the two equal.
+    kernels over a ``(K, B, h, w)`` view of the cells.
     """
     from kornia.filters import filter2d
 
     k, b = weight.shape[0], x.shape[0]
     out = filter2d(x[:, 0].unsqueeze(0).expand(k, b, *x.shape[-2:]), weight[:, 0].to(x.dtype), border_type="reflect")
     return out.transpose(0, 1)
-
-
-def correlate_conv2d(x: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
-    """:func:`correlate_direct` as one ``conv2d`` (mirror padding, then ``K`` output channels)."""
-    r = weight.shape[-1] // 2
-    xp = F.pad(x, (r, r, r, r), mode="reflect") if r else x
-    return F.conv2d(xp, weight.to(x.dtype))
 
 
 def fft_size(n: int) -> int:
@@ -325,11 +308,11 @@ def fft_work(bank: FFTBank, n_cells: int, device="cpu", double: bool = False) ->
     return tuple(torch.empty((n_cells, bank.n_channels, *bank.size), dtype=dtype, device=device) for _ in range(2))
 
 
-def correlate_fft_packed(x: torch.Tensor, bank: FFTBank, padded: bool = False, work=None):
+def correlate_fft_packed(x: torch.Tensor, bank: FFTBank, work=None):
     """The FFT correlation of :func:`correlate_fft` before unpacking.
 
     Args:
-        x, bank, padded: as for :func:`correlate_fft`.
+        x, bank: as for :func:`correlate_fft`.
         work: optional pair of complex buffers from :func:`fft_work` with at
             least ``B`` cells, of ``x``'s precision: the spectra products and
             the inverse transform go there instead of into fresh memory
@@ -347,12 +330,8 @@ def correlate_fft_packed(x: torch.Tensor, bank: FFTBank, padded: bool = False, w
     r = bank.radius
     double = x.dtype == torch.float64
     x = x if double else x.to(torch.float32)
-    if padded:
-        h, w = x.shape[-2] - 2 * r, x.shape[-1] - 2 * r
-        xp = x
-    else:
-        h, w = x.shape[-2:]
-        xp = F.pad(x, (r, r, r, r), mode="reflect") if r else x
+    h, w = x.shape[-2:]
+    xp = F.pad(x, (r, r, r, r), mode="reflect") if r else x
     spec = torch.fft.fft2(xp, s=bank.size)
     kernel = bank.spectrum_for(x.device, double)
     # One full 2-D inverse on contiguous memory: measured 1.2-1.5x faster per
@@ -367,21 +346,17 @@ def correlate_fft_packed(x: torch.Tensor, bank: FFTBank, padded: bool = False, w
     return out, slice(r, r + h), slice(r, r + w)
 
 
-def correlate_fft(x: torch.Tensor, bank: FFTBank, padded: bool = False) -> torch.Tensor:
+def correlate_fft(x: torch.Tensor, bank: FFTBank) -> torch.Tensor:
     """Mirror-padded correlation through the FFT.
 
     Args:
         x: ``(B, 1, h, w)`` cells (``h + 2 r`` and ``w + 2 r`` at most ``bank.size``).
         bank: the kernels' :class:`FFTBank`.
-        padded: ``x`` already carries a border of ``r`` real (or mirrored)
-            pixels on each side: no padding, and the output is the inner
-            ``(h - 2 r, w - 2 r)`` (a "valid" correlation; dense tiles).
 
     Returns:
-        ``(B, K, h, w)`` responses (``(B, K, h - 2r, w - 2r)`` if ``padded``),
-        complex for complex kernels.
+        ``(B, K, h, w)`` responses, complex for complex kernels.
     """
-    full, rows, cols = correlate_fft_packed(x, bank, padded)
+    full, rows, cols = correlate_fft_packed(x, bank)
     out = full[..., rows, cols]
     if bank.complex:
         return out

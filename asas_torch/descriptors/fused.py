@@ -58,7 +58,7 @@ class Fused(Descriptor):
         from asas_torch.config import DescriptorConfig
 
         base = base_config if base_config is not None else DescriptorConfig()
-        super().__init__(base.mode)
+        super().__init__()
         parts = [str(p) for p in parts]
         if not parts:
             raise ValueError("parts: a fused descriptor needs at least one part")

@@ -15,7 +15,6 @@ from asas_torch.kernels import fused_cpu
 from ._base import Descriptor
 from ._checks import check_cells, check_option, check_scales
 from .batching import batch_size, memory_batches
-from .dense import dense_gist
 from .filters import FFTBank, correlate_direct, correlate_fft, correlation_matrix, fft_bank_for, gabor_bank
 from .rotation import RI_MODES, rotate_invariant
 
@@ -335,9 +334,8 @@ class GIST(Descriptor):
         ri: str = "local",
         window: float = 6.0,
         conv: str = "auto",
-        mode: str = "cell",
     ):
-        super().__init__(mode)
+        super().__init__()
         self.scales = check_scales(scales)
         if not isinstance(n_orientations, int) or n_orientations < 1:
             raise ValueError(f"n_orientations: expected a positive integer, got {n_orientations!r}")
@@ -370,20 +368,17 @@ class GIST(Descriptor):
 
         return DescriptorConfig(
             name="gist", scales=list(self.scales), n_orientations=self.n_orientations, ri=self.ri,
-            wavelength=self.wavelength, window=self.window, conv=self.conv, mode=self.mode,
+            wavelength=self.wavelength, window=self.window, conv=self.conv,
         )
 
     @classmethod
     def from_config(cls, cfg) -> "GIST":
-        return cls(cfg.scales, cfg.n_orientations, cfg.wavelength, cfg.ri, cfg.window, cfg.conv, cfg.mode)
+        return cls(cfg.scales, cfg.n_orientations, cfg.wavelength, cfg.ri, cfg.window, cfg.conv)
 
     def _describe(self, cells):
         return gist(cells, self.scales, self.n_orientations, self.wavelength, self.ri, self.window, self.conv,
                     _bank=self._bank)
 
-    def _describe_dense(self, images, cell_size):
-        return dense_gist(images, self._bank, self.conv == "direct", cell_size, self.ri)
-
     def _repr_fields(self):
         return dict(scales=self.scales, n_orientations=self.n_orientations, wavelength=self.wavelength,
-                    ri=self.ri, window=self.window, conv=self.conv, mode=self.mode)
+                    ri=self.ri, window=self.window, conv=self.conv)

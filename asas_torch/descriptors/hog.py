@@ -256,9 +256,6 @@ class HOG(Descriptor):
 
     Args: as :func:`hog`, and ``cell_size``, the cell side whose resize
     matrices the module holds as buffers (default 50, the thesis's cells).
-    ``mode`` is accepted for a uniform API; HOG's ``describe_image`` always
-    tiles (its per-cell cost is already tiny and a per-cell resize must not
-    mix neighbouring cells).
 
     Buffers (float64, not saved in the ``state_dict``: they follow from the
     options): ``resize_rows_{s}`` the ``(m_s, cell_size)`` row matrix of each
@@ -283,10 +280,9 @@ class HOG(Descriptor):
         normalize: str = "none",
         resize: str = "1/sigma",
         magnitude: str = "mean",
-        mode: str = "cell",
         cell_size: int = 50,
     ):
-        super().__init__(mode)
+        super().__init__()
         self.scales = check_scales(scales)
         if not isinstance(n_orientations, int) or n_orientations < 1:
             raise ValueError(f"n_orientations: expected a positive integer, got {n_orientations!r}")
@@ -317,12 +313,12 @@ class HOG(Descriptor):
 
         return DescriptorConfig(
             name="hog", scales=list(self.scales), n_orientations=self.n_orientations, ri=self.ri,
-            normalize=self.normalize, resize=self.resize, hog_magnitude=self.magnitude, mode=self.mode,
+            normalize=self.normalize, resize=self.resize, hog_magnitude=self.magnitude,
         )
 
     @classmethod
     def from_config(cls, cfg) -> "HOG":
-        return cls(cfg.scales, cfg.n_orientations, cfg.ri, cfg.normalize, cfg.resize, cfg.hog_magnitude, cfg.mode)
+        return cls(cfg.scales, cfg.n_orientations, cfg.ri, cfg.normalize, cfg.resize, cfg.hog_magnitude)
 
     def _describe(self, cells):
         ops = None

@@ -14,7 +14,6 @@ from asas_torch.kernels import fused_cpu
 from ._base import Descriptor
 from ._checks import NotFittedError, check_cells, check_option, check_scales
 from .batching import batch_size, memory_batches
-from .dense import dense_textons
 from .filters import (MR8_SUPPORT, FFTBank, correlate_direct, correlate_fft, correlate_fft_packed, fft_bank_for,
                       fft_work, mr8_bank)
 
@@ -183,7 +182,6 @@ class Textons(Descriptor):
         seed: seeds pixel sampling and k-means.
         max_iter: k-means iterations at most.
         chunk_size: cells filtered at once during ``fit``.
-        mode: "cell" or "dense" (for :meth:`describe_image`).
 
     Example:
         >>> t = Textons(n_textons=4).fit(torch.rand(8, 1, 50, 50))
@@ -202,9 +200,8 @@ class Textons(Descriptor):
         seed: int = 0,
         max_iter: int = 100,
         chunk_size: int = 2048,
-        mode: str = "cell",
     ):
-        super().__init__(mode)
+        super().__init__()
         if not isinstance(n_textons, int) or n_textons < 1:
             raise ValueError(f"n_textons: expected a positive integer, got {n_textons!r}")
         if not isinstance(pixels_per_cell, int) or pixels_per_cell < 1:
@@ -237,13 +234,13 @@ class Textons(Descriptor):
         return DescriptorConfig(
             name="textons", n_textons=self.n_textons, textons_pixels_per_cell=self.pixels_per_cell,
             textons_scales=list(self.scales), seed=self.seed, kmeans_iters=self.max_iter,
-            chunk_size=self.chunk_size, mode=self.mode,
+            chunk_size=self.chunk_size,
         )
 
     @classmethod
     def from_config(cls, cfg) -> "Textons":
         return cls(cfg.n_textons, cfg.textons_pixels_per_cell, cfg.textons_scales, 6, cfg.seed,
-                   cfg.kmeans_iters, cfg.chunk_size, cfg.mode)
+                   cfg.kmeans_iters, cfg.chunk_size)
 
     def sample_responses(self, cells: torch.Tensor) -> torch.Tensor:
         """The "giant matrix": ``pixels_per_cell`` MR8 vectors per cell, ``(N * p, 8)``."""
@@ -321,9 +318,6 @@ class Textons(Descriptor):
         self._check_fitted()
         return super().describe_image(images, cell_size)
 
-    def _describe_dense(self, images, cell_size):
-        return dense_textons(images, self.mr8, self.textons, cell_size)
-
     def _repr_fields(self):
         return dict(n_textons=self.n_textons, pixels_per_cell=self.pixels_per_cell, scales=self.scales,
-                    seed=self.seed, mode=self.mode, fitted=self.is_fitted)
+                    seed=self.seed, fitted=self.is_fitted)

@@ -4,5 +4,4 @@
 # the other fields here (their defaults) exactly as the single descriptors do.
 name: fused
 parts: [hog, gist, textons]   # any of hog, gist, textons, each once
-mode: cell
 chunk_size: 2048

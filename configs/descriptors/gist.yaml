@@ -6,5 +6,4 @@ wavelength: 2sigma            # 4 | 8 | 16 | 2sigma | 4sigma (tables 3-7)
 window: 6.0                   # kernel side about window * sigma (odd)
 ri: local                     # none | local | global (tables 3-7)
 conv: auto                    # auto (separable at every scale) | direct (kornia filter2d) | fft | separable
-mode: cell                    # cell | dense (filter whole images once; library and queries must match)
 chunk_size: 2048

@@ -7,5 +7,4 @@ ri: local                     # none | local | global (table 11)
 normalize: none               # none | l1 | l2; "none" measured best on the real Mars cells (0.77 vs 0.59 for l1)
 resize: 1/sigma               # 1/sigma (3.4.2 sizes 50, 25, 12, 8) | 0.5/sigma (3.2.2 text)
 hog_magnitude: mean           # mean: each scale's bins / its pixel count; sum: raw sums
-mode: cell                    # HOG always filters per cell
 chunk_size: 2048              # cells per forward pass (bounds memory)

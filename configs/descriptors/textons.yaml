@@ -5,5 +5,4 @@ textons_pixels_per_cell: 100  # random pixels per training cell for k-means
 textons_scales: [1, 2, 4]     # edge/bar filter scales (sigma across; 3 sigma along)
 kmeans_iters: 100             # Lloyd iterations at most
 seed: 0                       # pixel sampling and k-means++ start
-mode: cell                    # cell | dense
 chunk_size: 2048
