@@ -77,8 +77,8 @@ def descriptor_cost(module, cell_size: int = 50) -> dict:
         from asas_torch.descriptors.hog import hog_scale_sizes
 
         sizes = hog_scale_sizes(cell_size, module.scales, module.resize)
-        moved = cell_bytes + sum(2 * m * cell_size * F4 + m * m * F4 for m in sizes if m != cell_size) + out_bytes
-        note = "input, each resized scale written and read once, output"
+        moved = cell_bytes + sum(2 * m * cell_size * F4 for m in sizes if m != cell_size) + out_bytes
+        note = "input, the column pass written and read once, output (the row pass stays in cache)"
     else:
         # the responses as run: every filter's output written once and read once
         n_out = module.mr8.kernels.shape[0] if module.name == "textons" else module.out_dim

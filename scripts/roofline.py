@@ -110,9 +110,9 @@ def stage_costs(rates: dict) -> list[dict]:
                  "bytes": 2 * cell_bytes, "cells_per_s": r["per_s"] * r["cells_per_item"],
                  "bytes_note": "each cell read once and written once"})
     for name, what in (
-        ("hog", "HOG: 4 scales (resize GEMMs), gradients + binning (fused kernel)"),
-        ("gist", "GIST: 32 Gabor filters (separable / direct), mean magnitudes"),
-        ("textons", "MR8 by FFT, maxima over orientations, nearest texton, histogram"),
+        ("hog", "HOG: 4 scales (column GEMM; banded row pass, gradients, binning in the fused kernel)"),
+        ("gist", "GIST: 32 Gabor filters (separable GEMMs), mean magnitudes (fused kernel)"),
+        ("textons", "MR8 by FFT, maxima over orientations, nearest texton, histogram (fused kernel)"),
     ):
         cost = descriptor_cost(rates[name]["module"])
         rows.append({"stage": name, "what": what, "flops": cost["flops"], "bytes": cost["bytes"],
@@ -222,16 +222,17 @@ def report(rows, peak, bw, e2e, env) -> str:
         "",
         "## Where the rest of the time goes",
         "",
-        "- **HOG**: its FLOPs are the resize GEMMs (each scale a 50-row product, `m x 50 @ 50 x 50 @ 50 x m`); "
-        "GEMMs this small run far below the 2048x2048 peak (packing and edge handling dominate). Measured per cell "
-        "(docs/descriptors.md): about 3 us of resize GEMMs, 2.6 us of the fused gradient/binning kernel, under 1 us "
-        "of the rest. A banded resize (5x fewer multiply-adds) or all scales in one cache-resident pass are the "
-        "ways up (issue 15).",
-        "- **GIST**: the separable Gabor path is GEMM-shaped and gets the largest share of the peak; the rest is the "
-        "complex magnitude and the per-filter means, passes over full-size responses.",
+        "- **HOG**: the column pass of the resize is one GEMM over the stacked column matrices (a 50-row product, "
+        "far below the 2048x2048 peak: packing and edge handling dominate); the row pass runs inside the fused "
+        "kernel, per cell and banded (each row's few non-zero weights) while the cell is in cache, followed by the "
+        "gradients, the folded binning, constant-cell zeroing and rotation invariance. The kernel's passes are "
+        "scalar-heavy compares and sums over a cache-resident cell, so the stage sits below both roofs.",
+        "- **GIST**: the separable Gabor path is GEMM-shaped (column pass first, as one product over the cells side by "
+        "side, into reused cache-sized buffers; products that are exactly zero skipped) and gets the largest share "
+        "of the peak; the rest is the recombination into complex magnitudes and the per-filter means (fused kernel).",
         "- **Textons**: the FLOPs are FFTs (counted as 5 n log2 n), which run at a small fraction of a GEMM's rate; "
-        "per-cell FFTs of 64x64 padded cells also pay planning and padding per cell. Overlap-save FFTs of whole "
-        "tiles or separable filters are the ways up (issue 15).",
+        "the inverse FFTs are about 800 of 1,100 us per cell on one core. Computing the 14 separable filters of the "
+        "bank as matrix products (7 of the 19 packed FFT channels) is the next way up.",
         "- **k-NN**: per block of 64 queries and library tile of at most 5,120 rows, one 32-deep GEMM (skinny, so "
         "below peak), then a compiled merge into each query's running k smallest while the tile's distances are "
         "still in cache: memory traffic is the library once per block, and the merge's comparisons are the rest "

@@ -13,6 +13,8 @@ run (direct convolution, or FFT with ``5 n log2 n`` per complex transform of
 
 from __future__ import annotations
 
+import numpy as np
+
 import math
 
 __all__ = ["THESIS_OPS", "thesis_ops", "implemented_ops", "complexity_rows"]
@@ -52,11 +54,16 @@ def implemented_ops(descriptor, cell_size: int = 50) -> int:
     if name == "hog":
         from .hog import hog_scale_sizes
 
+        from .filters import resize_matrix
+
         sizes = hog_scale_sizes(n, descriptor.scales, descriptor.resize)
         resized = [m for m in sizes if m != n]  # a scale at the cell's own size is not resized
-        resize = 2 * (n * n * sum(resized) + sum(n * m * m for m in resized))  # two matmuls
-        grads = sum(12 * m * m for m in sizes)  # 2 differences, hypot, atan2, binning
-        return int(resize + grads)
+        # The column pass is one GEMM over the stacked column matrices; the
+        # row pass (CPU kernel) multiplies only each row's non-zero band.
+        columns = 2 * n * n * sum(resized)
+        rows = sum(2 * m * int(np.count_nonzero(resize_matrix(n, m))) for m in resized)
+        grads = sum(12 * m * m for m in sizes)  # 2 differences, magnitude, binning
+        return int(columns + rows + grads)
     if name == "gist":
         from .gist import _path
 
