@@ -48,8 +48,9 @@ def test_seed_makes_training_reproducible():
     torch.testing.assert_close(a, b)
 
 
-def test_flops_match_hand_count():
-    clf = CNNClassifier(epochs=1, width=4).fit(*_stripes_vs_noise(8, seed=0))
+@pytest.mark.parametrize("input_norm, extra", [("dataset", 0), ("cell+mean", 1)])
+def test_flops_match_hand_count(input_norm, extra):
+    clf = CNNClassifier(epochs=1, width=4, input_norm=input_norm, tta=False).fit(*_stripes_vs_noise(8, seed=0))
     # 2 * MACs: the 3x3 stem at 50x50, then three basic blocks (two 3x3
     # convs, the first with stride 2) at 25x25, 13x13 and 7x7, each with a
     # 1x1 stride-2 projection shortcut, and the head. (The residual net
@@ -58,8 +59,10 @@ def test_flops_match_hand_count():
     b1 = 2 * 9 * 4 * 4 * 25 * 25 + 4 * 4 * 25 * 25
     b2 = 9 * 4 * 8 * 13 * 13 + 9 * 8 * 8 * 13 * 13 + 4 * 8 * 13 * 13
     b3 = 9 * 8 * 16 * 7 * 7 + 9 * 16 * 16 * 7 * 7 + 8 * 16 * 7 * 7
-    head = 16 * 2
+    head = (16 + extra) * 2  # cell+mean: the cell's mean is one more head input
     assert clf.flops_per_cell(50) == 2 * (stem + b1 + b2 + b3 + head)
+    clf.tta = True  # eight forward passes per cell
+    assert clf.flops_per_cell(50) == 8 * 2 * (stem + b1 + b2 + b3 + head)
 
 
 def test_bad_input():
@@ -80,6 +83,66 @@ def test_module_shapes():
     assert net(torch.rand(2, 1, 100, 100)).shape == (2, 3)
     # Sized for 50x50 cells: a few hundred KB of weights, far under 5 MB.
     assert 50_000 < sum(p.numel() for p in net.parameters()) < 150_000
+
+
+# ------------------------------------------------- input norm, TTA, options
+
+
+def test_cell_standardisation_is_invariant_to_exposure_and_gain():
+    torch.manual_seed(0)
+    x = 0.3 + 0.2 * torch.rand(6, 1, 50, 50)
+    relit = 0.1 + 1.7 * x  # gain and offset, still well above the std floor
+    cell = TerrainCNN(3, input_norm="cell").eval()
+    torch.testing.assert_close(cell(relit), cell(x), rtol=1e-4, atol=1e-4)
+    dataset = TerrainCNN(3, input_norm="dataset").eval()
+    assert (dataset(relit) - dataset(x)).abs().max() > 1e-2  # the test can tell
+    # cell+mean sees the gain and offset only through the mean, one more head input.
+    with_mean = TerrainCNN(3, input_norm="cell+mean", width=4).eval()
+    assert with_mean.head[1].in_features == 4 * 4 + 1
+    expected_shift = with_mean.head[1].weight[:, -1] * (relit - x).mean(dim=(1, 2, 3)).view(-1, 1) / 0.25
+    torch.testing.assert_close(with_mean(relit) - with_mean(x), expected_shift, rtol=1e-3, atol=1e-4)
+
+
+def test_tta_is_the_mean_softmax_over_the_eight_symmetries():
+    x, y = _stripes_vs_noise(8, seed=0)
+    clf = CNNClassifier(epochs=1, width=4, seed=0).fit(x, y)
+    plain = clf.predict_proba(x)
+    views = [torch.rot90(x, k, dims=(2, 3)) for k in range(4)]
+    views += [v.transpose(2, 3) for v in views]  # a transpose is a flip after a turn: the other four
+    reference = torch.stack([clf.predict_proba(v) for v in views]).mean(0)
+    clf.tta = True
+    torch.testing.assert_close(clf.predict_proba(x), reference)
+    # The average is over the whole group: every symmetry of the input gives it.
+    for v in views[1:]:
+        torch.testing.assert_close(clf.predict_proba(v), reference, rtol=1e-5, atol=1e-6)
+    assert not torch.allclose(plain, reference)
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("input_norm", "image", r"input_norm: 'image' is not one of dataset, cell, cell\+mean"),
+    ("dropout", 1.0, r"dropout must be in \[0, 1\), got 1.0"),
+    ("label_smoothing", -0.1, r"label_smoothing must be in \[0, 1\), got -0.1"),
+    ("arch", "vit", r"arch: 'vit' is not one of resnet, energy"),
+])
+def test_bad_options_are_named(field, value, message):
+    with pytest.raises(ValueError, match=message):
+        CNNClassifier(epochs=1, **{field: value}).fit(*_stripes_vs_noise(4, seed=0))
+
+
+def test_label_smoothing_changes_training_and_strong_photometric_stays_in_range():
+    x, y = _stripes_vs_noise(8, seed=0)
+    a = CNNClassifier(epochs=1, width=4, seed=0).fit(x, y).predict_proba(x)
+    b = CNNClassifier(epochs=1, width=4, seed=0, label_smoothing=0.2).fit(x, y).predict_proba(x)
+    assert not torch.equal(a, b)
+    torch.manual_seed(0)
+    cells = torch.rand(64, 1, 50, 50)
+    strong = build_augmentation(("photometric_strong",))(cells)
+    torch.manual_seed(0)
+    light = build_augmentation(("photometric",))(cells)
+    assert float(strong.min()) >= 0 and float(strong.max()) <= 1
+    # Wider ranges: the strong set moves the cells' means further.
+    spread = [float((v.mean(dim=(1, 2, 3)) - cells.mean(dim=(1, 2, 3))).abs().mean()) for v in (strong, light)]
+    assert spread[0] > 1.5 * spread[1]
 
 
 # ------------------------------------------------------------------ epochs
@@ -233,8 +296,31 @@ def test_checkpoint_round_trip(fitted, synthetic, tmp_path):
     assert loaded.flops_per_cell() == fitted.flops_per_cell()
     assert loaded.provenance_ == {"cells": "synthetic"} and loaded.epochs == 3 and loaded.seed == 5
     assert path.stat().st_size < 1_000_000
+    assert (loaded.input_norm, loaded.dropout, loaded.label_smoothing, loaded.tta) == ("cell", 0.2, 0.0, False)
     # Still an ordinary weights-only torch file.
     assert torch.load(path, weights_only=True)["format"] == "asas-terrain-cnn"
+
+
+def test_checkpoint_keeps_the_input_norm_and_tta(synthetic, tmp_path):
+    clf = CNNClassifier(epochs=1, width=4, seed=0, input_norm="cell+mean", tta=True, label_smoothing=0.1).fit(
+        synthetic.cells, synthetic.labels, 3)
+    loaded = CNNClassifier.load(clf.save(tmp_path / "cell.ckpt"))
+    assert (loaded.input_norm, loaded.tta, loaded.label_smoothing) == ("cell+mean", True, 0.1)
+    assert torch.equal(loaded.predict_proba(synthetic.cells), clf.predict_proba(synthetic.cells))
+
+
+def test_checkpoint_from_before_the_input_norm_loads_as_it_was_trained(synthetic, tmp_path):
+    from asas_torch.checkpoint_io import load_checked, save_checked
+
+    old = CNNClassifier(epochs=1, width=4, seed=0, input_norm="dataset", tta=False).fit(
+        synthetic.cells, synthetic.labels, 3)
+    payload = load_checked(old.save(tmp_path / "new.ckpt"), "CNN checkpoint")
+    payload.pop("content_sha256", None)
+    for key in ("input_norm", "dropout", "label_smoothing", "tta", "arch"):
+        del payload["params"][key]  # what a checkpoint written before them holds
+    loaded = CNNClassifier.load(save_checked(payload, tmp_path / "old.ckpt", "CNN checkpoint"))
+    assert (loaded.input_norm, loaded.tta, loaded.arch) == ("dataset", False, "resnet")
+    assert torch.equal(loaded.predict_proba(synthetic.cells), old.predict_proba(synthetic.cells))
 
 
 def test_checkpoint_with_a_flipped_byte_is_refused(fitted, tmp_path):

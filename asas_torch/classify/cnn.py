@@ -3,11 +3,22 @@
 The thesis (3.4.2) leaves CNNs out for their cost on a rover's computer and
 names a comparison as future work. This is that comparison's baseline: a
 compact residual network sized for 50x50 grey cells (:mod:`.cnn_network`),
-on the raw cells (no per-cell normalisation, so brightness stays available,
-as it does for intensity thresholding), trained with class-balanced
+on the raw cells, each standardised by its own mean and std inside the
+network (``input_norm="cell"``, since issue 12: invariant to the exposure
+and gain that differ between sols; docs/results/cnn_variants.md), trained
+with class-balanced
 cross-entropy and batched ``kornia.augmentation`` (:mod:`.cnn_augment`) by a
 Lightning loop whose validation split is grouped by sol or source image
-(:mod:`.cnn_training`); a CPU training is reproducible bit for bit.
+(:mod:`.cnn_training`); a CPU training is reproducible bit for bit with the
+same number of torch threads (one thread against two moved the sol-split
+average of one model by a point). Standardisation over the training cells
+as a whole (``input_norm="dataset"``, the default before issue 12) or with
+the cell's mean as one more head input (``"cell+mean"``), test-time
+averaging over the 8 symmetries of the square (``tta``), a filter-bank
+network (``arch="energy"``) and stronger photometric augmentation are
+options: none won on both the sol split and the sol-range CV
+(docs/results/cnn_variants.md); ``label_smoothing`` and ``dropout`` are
+parameters too, not measured there.
 
 :class:`CNNClassifier` is a scikit-learn estimator (``BaseEstimator``,
 ``ClassifierMixin``: ``clone``, ``get_params``, ``GridSearchCV`` and
@@ -37,10 +48,10 @@ from torch.nn import functional as F
 from asas_torch.checkpoint_io import CheckpointError, load_checked, save_checked
 
 from .cnn_augment import AUGMENTATIONS, DEFAULT_AUGMENT, build_augmentation, exact_rotation90
-from .cnn_network import TerrainCNN, check_cells
+from .cnn_network import ARCHITECTURES, INPUT_NORMS, TerrainCNN, TextureEnergyNet, check_cells
 from .cnn_training import train_network
 
-__all__ = ["TerrainCNN", "CNNClassifier", "build_augmentation", "exact_rotation90", "AUGMENTATIONS",
+__all__ = ["TerrainCNN", "TextureEnergyNet", "CNNClassifier", "build_augmentation", "exact_rotation90", "AUGMENTATIONS",
            "DEFAULT_AUGMENT", "CHECKPOINT_FORMAT", "CheckpointError"]
 
 #: ``format`` field of a CNN checkpoint.
@@ -84,6 +95,19 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
             augmentation.
         log_dir: write TensorBoard curves (train/val loss, val balanced
             accuracy, learning rate) under this folder; None: none.
+        input_norm: how the network standardises a cell (see
+            :data:`~asas_torch.classify.cnn_network.INPUT_NORMS`): ``cell``
+            (its own mean and std, the default), ``dataset`` (the training
+            cells' mean and std), ``cell+mean`` (``cell`` plus its mean as a
+            head input).
+        dropout: before the linear head.
+        label_smoothing: of the cross-entropy, in [0, 1).
+        arch: the network, a name of
+            :data:`~asas_torch.classify.cnn_network.ARCHITECTURES`:
+            ``resnet`` (:class:`TerrainCNN`) or ``energy`` (a filter bank
+            with log-energy pooling, :class:`TextureEnergyNet`).
+        tta: :meth:`predict_proba` averages the softmax over the 8 symmetries
+            of the square (flips x quarter turns; 8x the inference cost).
 
     Example:
         >>> cells = torch.rand(64, 1, 32, 32); labels = torch.arange(64) % 2
@@ -106,6 +130,11 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
         lr_patience: int = 3,
         seed: int = 0,
         log_dir: str | None = None,
+        input_norm: str = "cell",
+        dropout: float = 0.2,
+        label_smoothing: float = 0.0,
+        tta: bool = False,
+        arch: str = "resnet",
     ):
         self.epochs = epochs
         self.batch_size = batch_size
@@ -119,6 +148,11 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
         self.lr_patience = lr_patience
         self.seed = seed
         self.log_dir = log_dir
+        self.input_norm = input_norm
+        self.dropout = dropout
+        self.label_smoothing = label_smoothing
+        self.tta = tta
+        self.arch = arch
 
     def fit(self, cells: torch.Tensor, labels, n_classes: int | None = None, groups: Sequence | None = None,
             classes: Sequence[str] | None = None, preprocess_config: dict | None = None,
@@ -140,6 +174,14 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
             raise ValueError(f"batch_size must be >= 1, got {self.batch_size}")
         if not 0 <= self.val_fraction < 1:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if self.input_norm not in INPUT_NORMS:
+            raise ValueError(f"input_norm: {self.input_norm!r} is not one of {', '.join(INPUT_NORMS)}")
+        if self.arch not in ARCHITECTURES:
+            raise ValueError(f"arch: {self.arch!r} is not one of {', '.join(ARCHITECTURES)}")
+        if not 0 <= self.dropout < 1:
+            raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if not 0 <= self.label_smoothing < 1:
+            raise ValueError(f"label_smoothing must be in [0, 1), got {self.label_smoothing}")
         cells = check_cells(cells)
         labels = torch.as_tensor(np.asarray(labels), dtype=torch.long)
         if labels.shape != (cells.shape[0],):
@@ -155,7 +197,8 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
             cells, labels, n_classes, groups, epochs=epochs, batch_size=self.batch_size, lr=self.lr,
             weight_decay=self.weight_decay, class_weight=self.class_weight, width=self.width, augment=self.augment,
             val_fraction=self.val_fraction, patience=self.patience, lr_patience=self.lr_patience, seed=self.seed,
-            log_dir=self.log_dir)
+            log_dir=self.log_dir, input_norm=self.input_norm, dropout=float(self.dropout),
+            label_smoothing=float(self.label_smoothing), arch=self.arch)
         self.model_ = trained.model
         self._set_classes(n_classes, classes)
         self.cell_size_ = int(cells.shape[-1])
@@ -205,12 +248,23 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
 
     @torch.no_grad()
     def predict_proba(self, cells: torch.Tensor, chunk_size: int = 2048) -> torch.Tensor:
-        """``(B, n_classes)`` class probabilities (softmax)."""
+        """``(B, n_classes)`` class probabilities (softmax; with ``tta`` the
+        mean softmax over the 8 symmetries of the square)."""
         self._check_fitted()
         cells = check_cells(cells)
         self.model_.eval()
-        out = [F.softmax(self.model_(chunk), dim=1) for chunk in cells.split(chunk_size)]
+        out = [self._softmax(chunk) for chunk in cells.split(chunk_size)]
         return torch.cat(out) if out else torch.empty(0, self.n_classes_)
+
+    def _softmax(self, cells: torch.Tensor) -> torch.Tensor:
+        if not self.tta:
+            return F.softmax(self.model_(cells), dim=1)
+        total = 0.0
+        for turns in range(4):
+            turned = torch.rot90(cells, turns, dims=(-2, -1))
+            for view in (turned, turned.flip(-1)):
+                total = total + F.softmax(self.model_(view), dim=1)
+        return total / 8
 
     def predict(self, cells: torch.Tensor) -> torch.Tensor:
         """``(B,)`` predicted class indices."""
@@ -227,14 +281,16 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
         return float((self.predict(cells) == labels).double().mean())
 
     def flops_per_cell(self, cell_size: int = 50) -> int:
-        """Floating-point operations of one forward pass on one cell
-        (multiply-adds count 2), by ``torch.utils.flop_counter``."""
+        """Floating-point operations of :meth:`predict_proba` on one cell:
+        one forward pass, eight with ``tta`` (multiply-adds count 2; convs
+        and matrix products, by ``torch.utils.flop_counter``)."""
         from torch.utils.flop_counter import FlopCounterMode
 
         self._check_fitted()
         counter = FlopCounterMode(display=False)
         with counter, torch.no_grad():
-            self.model_.eval()(torch.zeros(1, 1, cell_size, cell_size))
+            self.model_.eval()
+            self._softmax(torch.zeros(1, 1, cell_size, cell_size))
         return int(counter.get_total_flops())
 
     def n_parameters(self) -> int:
@@ -298,7 +354,9 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
             "params": {"epochs": int(self.epochs), "batch_size": int(self.batch_size), "lr": float(self.lr),
                        "weight_decay": float(self.weight_decay), "class_weight": self.class_weight,
                        "augment": list(self.augment), "val_fraction": float(self.val_fraction),
-                       "patience": int(self.patience), "lr_patience": int(self.lr_patience), "seed": int(self.seed)},
+                       "patience": int(self.patience), "lr_patience": int(self.lr_patience), "seed": int(self.seed),
+                       "input_norm": self.input_norm, "dropout": float(self.dropout),
+                       "label_smoothing": float(self.label_smoothing), "tta": bool(self.tta), "arch": self.arch},
             "training": {"best_epoch": self.best_epoch_, "epochs_run": self.epochs_run_,
                          "val_balanced_accuracy": self.val_score_, "n_val": self.n_val_},
             "provenance": dict(provenance or {}),
@@ -329,8 +387,13 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
         clf = cls(epochs=p["epochs"], batch_size=p["batch_size"], lr=p["lr"], weight_decay=p["weight_decay"],
                   class_weight=p["class_weight"], width=payload["width"], augment=tuple(p["augment"]),
                   val_fraction=p["val_fraction"], patience=p["patience"], lr_patience=p["lr_patience"],
-                  seed=p["seed"])
-        model = TerrainCNN(payload["n_classes"], width=payload["width"])
+                  seed=p["seed"], input_norm=p.get("input_norm", "dataset"), dropout=p.get("dropout", 0.2),
+                  label_smoothing=p.get("label_smoothing", 0.0), tta=p.get("tta", False),
+                  arch=p.get("arch", "resnet"))
+        if clf.arch not in ARCHITECTURES:
+            raise CheckpointError(f"{path}: CNN checkpoint arch {clf.arch!r} is not one of {', '.join(ARCHITECTURES)}")
+        model = ARCHITECTURES[clf.arch](payload["n_classes"], width=payload["width"], dropout=clf.dropout,
+                                        input_norm=clf.input_norm)
         model.load_state_dict(payload["state_dict"])
         clf.model_ = model.eval()
         clf._set_classes(int(payload["n_classes"]), payload["classes"])

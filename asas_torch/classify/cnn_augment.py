@@ -12,7 +12,7 @@ from torch import nn
 __all__ = ["build_augmentation", "exact_rotation90", "AUGMENTATIONS", "DEFAULT_AUGMENT"]
 
 #: Augmentation groups :func:`build_augmentation` knows.
-AUGMENTATIONS = ("flip", "rot90", "photometric", "noise", "blur", "scale")
+AUGMENTATIONS = ("flip", "rot90", "photometric", "photometric_strong", "noise", "blur", "scale")
 #: The default set: the texture's symmetries and light changes. Validation on
 #: held-out training sols could not rank the variants (it preferred none,
 #: within its noise); the later sols score this set 68.1 %, none 63.9 %
@@ -57,6 +57,8 @@ def build_augmentation(names: Sequence[str] = DEFAULT_AUGMENT) -> nn.Module:
             - ``rot90``: 0-3 quarter turns, exact (:func:`exact_rotation90`);
             - ``photometric``: brightness +-0.1, contrast x0.8-1.2, gamma
               0.8-1.25 (light and exposure differ between sols and cameras);
+            - ``photometric_strong``: brightness +-0.25, contrast x0.5-1.6,
+              gamma 0.6-1.6 (instead of ``photometric``, which it overrides);
             - ``noise``: Gaussian noise, std 0.02, on half the cells;
             - ``blur``: Gaussian blur 3x3, sigma 0.1-1.0, on a third;
             - ``scale``: zoom x0.9-1.1 with reflected borders, on half.
@@ -80,7 +82,10 @@ def build_augmentation(names: Sequence[str] = DEFAULT_AUGMENT) -> nn.Module:
         ops.append(exact_rotation90())
     if "scale" in names:
         ops.append(K.RandomAffine(degrees=0.0, scale=(0.9, 1.1), padding_mode="reflection", p=0.5))
-    if "photometric" in names:
+    if "photometric_strong" in names:
+        ops += [K.RandomBrightness(brightness=(0.75, 1.25), p=0.8), K.RandomContrast(contrast=(0.5, 1.6), p=0.8),
+                K.RandomGamma(gamma=(0.6, 1.6), p=0.8)]
+    elif "photometric" in names:
         ops += [K.RandomBrightness(brightness=(0.9, 1.1), p=0.8), K.RandomContrast(contrast=(0.8, 1.2), p=0.8),
                 K.RandomGamma(gamma=(0.8, 1.25), p=0.8)]
     if "blur" in names:

@@ -19,7 +19,7 @@ from torch import nn
 from torch.nn import functional as F
 
 from .cnn_augment import build_augmentation
-from .cnn_network import TerrainCNN
+from .cnn_network import ARCHITECTURES, TerrainCNN
 
 __all__ = ["train_network", "TrainedNetwork"]
 
@@ -60,7 +60,8 @@ def _balanced_accuracy(pred: torch.Tensor, y: torch.Tensor, n_classes: int) -> f
 
 
 def _lightning_module(model: TerrainCNN, augment: nn.Module, class_weight: torch.Tensor, lr: float,
-                      weight_decay: float, n_classes: int, lr_patience: int, epochs: int, validate: bool):
+                      weight_decay: float, n_classes: int, lr_patience: int, epochs: int, validate: bool,
+                      label_smoothing: float = 0.0):
     import lightning as L
 
     class LitTerrainCNN(L.LightningModule):
@@ -78,7 +79,7 @@ def _lightning_module(model: TerrainCNN, augment: nn.Module, class_weight: torch
             x, y = batch
             with torch.no_grad():
                 x = self.augment(x)
-            loss = F.cross_entropy(self.model(x), y, weight=self.class_weight)
+            loss = F.cross_entropy(self.model(x), y, weight=self.class_weight, label_smoothing=label_smoothing)
             self.log("train/loss", loss, on_step=False, on_epoch=True)
             return loss
 
@@ -153,7 +154,8 @@ class TrainedNetwork:
 def train_network(cells: torch.Tensor, labels: torch.Tensor, n_classes: int, groups: Sequence | None, *,
                   epochs: int, batch_size: int, lr: float, weight_decay: float, class_weight: str | None,
                   width: int, augment: Sequence[str], val_fraction: float, patience: int, lr_patience: int,
-                  seed: int, log_dir: str | None) -> TrainedNetwork:
+                  seed: int, log_dir: str | None, input_norm: str = "dataset", dropout: float = 0.2,
+                  label_smoothing: float = 0.0, arch: str = "resnet") -> TrainedNetwork:
     """Train a :class:`TerrainCNN` on checked cells ``(B, 1, h, w)`` and
     labels ``(B,)`` (see :class:`~asas_torch.classify.cnn.CNNClassifier` for
     the parameters)."""
@@ -176,8 +178,10 @@ def train_network(cells: torch.Tensor, labels: torch.Tensor, n_classes: int, gro
 
     torch.manual_seed(seed)
     std = float(x_tr.std()) or 1.0
-    model = TerrainCNN(n_classes, float(x_tr.mean()), std, width=width)
-    lit = _lightning_module(model, aug, weight, lr, weight_decay, n_classes, lr_patience, epochs, bool(len(va)))
+    model = ARCHITECTURES[arch](n_classes, float(x_tr.mean()), std, width=width, dropout=dropout,
+                                input_norm=input_norm)
+    lit = _lightning_module(model, aug, weight, lr, weight_decay, n_classes, lr_patience, epochs, bool(len(va)),
+                            label_smoothing)
     loader = torch.utils.data.DataLoader(
         torch.utils.data.TensorDataset(x_tr, y_tr), batch_size=batch_size, shuffle=True,
         generator=torch.Generator().manual_seed(seed),

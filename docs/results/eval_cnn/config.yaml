@@ -22,11 +22,14 @@ descriptor:
   - 2.0
   - 4.0
   seed: 0
-  mode: cell
   chunk_size: 2048
   hog_magnitude: mean
   conv: auto
   kmeans_iters: 100
+  parts:
+  - hog
+  - gist
+  - textons
 classifier:
   k: 15
   intensity_thresholding: adaptive
@@ -41,8 +44,9 @@ classifier:
   chunk_size: 8192
   fifo_capacity: 0
   adaptive_rule: loo
-  svm_kernel: linear
-  svm_C: 3.0
+  svm_kernel: rbf
+  svm_C: 1.0
+  calibration: isotonic
 traffic:
   terrains:
   - bedrock
@@ -68,4 +72,14 @@ pipeline:
   camera_focal_px: 600.0
   camera_tilt_deg: 30.0
   position_tolerance: 0.5
+  high_risk_probability: 0.5
+read:
+  pds_scaling: auto
+  stretch_percentiles:
+  - 1.0
+  - 99.0
+  stretch_range:
+  - 0.0
+  - 1.0
+  max_pixels: 50000000
 seed: 0
