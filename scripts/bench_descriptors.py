@@ -43,7 +43,7 @@ sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
 
-from ceiling import descriptor_cost, measure_ceilings, roof_fraction  # noqa: E402
+from ceiling import descriptor_cost, measure_ceilings_apart, roof_fraction  # noqa: E402
 
 
 def _threads(args) -> int:
@@ -330,8 +330,6 @@ def main(argv=None) -> int:
 
     ours = {n: spawn_worker(n, args, per_desc_cells[n]) for n in names}
     peers = run_peers(names, n_peer, args.cell_size)
-    ceil = measure_ceilings(quick)
-    env.update(peak_gflops=ceil["peak"] / 1e9, bandwidth_gbs=ceil["bandwidth"] / 1e9)
 
     from asas_torch.descriptors import build_descriptor
     from asas_torch.descriptors.complexity import thesis_ops, implemented_ops, THESIS_OPS
@@ -353,10 +351,6 @@ def main(argv=None) -> int:
             "thesis_printed_ops": THESIS_OPS[n], "thesis_method_ops": thesis_ops(d, args.cell_size),
             "implemented_flops": implemented_ops(d, args.cell_size),
         })
-        cost = descriptor_cost(d, args.cell_size)
-        roof = roof_fraction(cost["flops"], cost["bytes"], o["cells_per_s"], ceil["peak"], ceil["bandwidth"])
-        rows[-1].update(bytes_per_cell=cost["bytes"], gflops=roof["gflops"], roof_fraction=roof["fraction"],
-                        roof_bound=roof["bound"])
 
     result = {"env": env, "descriptors": rows}
     print(f"# Descriptor benchmark ({'quick' if quick else 'full'})\n")
@@ -378,12 +372,6 @@ def main(argv=None) -> int:
         print(f"| {r['descriptor']} | {_fmt(r['cells_per_cpu_s'])} | {_fmt(r['peer_cells_per_cpu_s'], 1)} | "
               f"{_fmt(r['cpu_ratio_vs_loop'], 1)}x | {_fmt(pr.get('fft_loop_cpu'), 1)} | "
               f"{_fmt(r['cpu_ratio_vs_fftconvolve'], 1) + 'x' if r['cpu_ratio_vs_fftconvolve'] else '-'} |")
-    print(f"\nThe roof in this run: GEMM {env['peak_gflops']:.0f} GFLOP/s, bandwidth {env['bandwidth_gbs']:.1f} GB/s "
-          "(cost model: scripts/ceiling.py)\n")
-    print("| descriptor | FLOP/cell | bytes/cell | achieved GFLOP/s | fraction of roof | bound |\n|---|---:|---:|---:|---:|---|")
-    for r in rows:
-        print(f"| {r['descriptor']} | {_fmt(r['implemented_flops'])} | {_fmt(r['bytes_per_cell'])} | {r['gflops']:.1f} | "
-              f"{100 * r['roof_fraction']:.1f} % | {r['roof_bound']} |")
     print("\nPeer loops: " + "; ".join(f"{r['descriptor']}: {r['peer_loop']}" for r in rows))
 
     if args.stream:
@@ -404,6 +392,20 @@ def main(argv=None) -> int:
         print("| sigma | kernel | direct | fft | separable |\n|---:|---:|---:|---:|---:|")
         for r in sweep:
             print(f"| {r['sigma']:g} | {r['kernel']}x{r['kernel']} | {_fmt(r['direct'])} | {_fmt(r['fft'])} | {_fmt(r['separable'])} |")
+
+    ceil = measure_ceilings_apart(quick)
+    env.update(peak_gflops=ceil["peak"] / 1e9, bandwidth_gbs=ceil["bandwidth"] / 1e9)
+    for r in rows:
+        cost = descriptor_cost(build_descriptor({"name": r["descriptor"]}), args.cell_size)
+        roof = roof_fraction(cost["flops"], cost["bytes"], r["cells_per_s"], ceil["peak"], ceil["bandwidth"])
+        r.update(bytes_per_cell=cost["bytes"], gflops=roof["gflops"], roof_fraction=roof["fraction"],
+                 roof_bound=roof["bound"])
+    print(f"\n## The roof in this run: GEMM {env['peak_gflops']:.0f} GFLOP/s, bandwidth {env['bandwidth_gbs']:.1f} GB/s "
+          "(cost model: scripts/ceiling.py)\n")
+    print("| descriptor | FLOP/cell | bytes/cell | achieved GFLOP/s | fraction of roof | bound |\n|---|---:|---:|---:|---:|---|")
+    for r in rows:
+        print(f"| {r['descriptor']} | {_fmt(r['implemented_flops'])} | {_fmt(r['bytes_per_cell'])} | {r['gflops']:.1f} | "
+              f"{100 * r['roof_fraction']:.1f} % | {r['roof_bound']} |")
 
     result["wall_s"] = time.perf_counter() - t_start
     print(f"\n(total {result['wall_s']:.1f} s)")

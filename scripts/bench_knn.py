@@ -47,7 +47,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ceiling import knn_cost, measure_ceilings, roof_fraction  # noqa: E402
+from ceiling import knn_cost, measure_ceilings_apart, roof_fraction  # noqa: E402
 
 K, DIM, N_CLASSES = 25, 32, 3
 TARGET_VS_FAISS = 2.5
@@ -225,7 +225,7 @@ def main(argv=None) -> int:
         ap.error(f"--libraries: sizes must be at least {16 * K}, got {args.libraries!r}")
     base_q = args.queries or (20_000 if args.quick else 200_000)
     adds = args.adds or (60 if args.quick else 400)
-    ceil = measure_ceilings(args.quick)
+    ceil = measure_ceilings_apart(args.quick)
     machine = {"torch": torch.__version__, "torch_threads": torch.get_num_threads(), "cores": os.cpu_count(),
                "load_1min": os.getloadavg()[0], "python": platform.python_version()}
     try:

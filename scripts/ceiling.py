@@ -16,10 +16,11 @@
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import numpy as np
 
-__all__ = ["best_rate", "gemm_flops", "memory_bandwidth", "measure_ceilings", "descriptor_cost", "knn_cost",
+__all__ = ["best_rate", "gemm_flops", "memory_bandwidth", "measure_ceilings", "measure_ceilings_apart", "descriptor_cost", "knn_cost",
            "roof_fraction"]
 
 F4 = 4  # bytes per float32
@@ -65,6 +66,22 @@ def measure_ceilings(quick: bool = False) -> dict:
     bw = memory_bandwidth(mb, 3 if quick else 5)
     return {"peak": gemm_flops(n, 3 if quick else 5), "bandwidth": bw["best"],
             "copy": bw["copy"], "triad": bw["triad"], "stream_mb": mb, "gemm_n": n}
+
+
+def measure_ceilings_apart(quick: bool = False) -> dict:
+    """:func:`measure_ceilings` in a child process, so that the bandwidth
+    test's arrays (1.5 GB in full mode) never count in the caller's peak RSS
+    (nor in that of the workers it spawns later, which inherit it)."""
+    import json
+    import subprocess
+    import sys
+
+    code = ("import json, sys; sys.path.insert(0, sys.argv[1]); from ceiling import measure_ceilings; "
+            "print(json.dumps(measure_ceilings(sys.argv[2] == '1')))")
+    here = str(Path(__file__).resolve().parent)
+    res = subprocess.run([sys.executable, "-c", code, here, "1" if quick else "0"], capture_output=True, text=True,
+                         check=True)
+    return json.loads(res.stdout.strip().splitlines()[-1])
 
 
 def descriptor_cost(module, cell_size: int = 50) -> dict:

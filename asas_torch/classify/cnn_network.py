@@ -60,22 +60,33 @@ def _check_input_norm(input_norm: str) -> str:
     return input_norm
 
 
-def _standardise(net: nn.Module, cells: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
-    """The input standardisation of :data:`INPUT_NORMS` with ``net``'s
-    ``input_norm``, ``pixel_mean`` and ``pixel_std``: the standardised cells
-    and, for ``cell+mean``, the ``(B, 1)`` standardised cell means (else
-    None)."""
-    if net.input_norm == "dataset":
-        return (cells - net.pixel_mean) / net.pixel_std, None
-    if not len(cells):  # the std of no cells warns; there is nothing to standardise
-        return cells, cells.new_zeros(0, 1) if net.input_norm == "cell+mean" else None
-    mean = cells.mean(dim=(2, 3), keepdim=True)
-    std = cells.std(dim=(2, 3), keepdim=True).clamp_min(CELL_STD_FLOOR)
-    extra = (mean.flatten(1) - net.pixel_mean) / net.pixel_std if net.input_norm == "cell+mean" else None
-    return (cells - mean) / std, extra
+class _StandardisedInput(nn.Module):
+    """What every network here shares: the input standardisation of
+    :data:`INPUT_NORMS` (``input_norm``; buffers ``pixel_mean`` and
+    ``pixel_std``, the training cells' as a whole) and how many extra head
+    inputs it gives (``n_extra``: the cell mean under ``cell+mean``)."""
+
+    def __init__(self, pixel_mean: float, pixel_std: float, input_norm: str):
+        super().__init__()
+        self.input_norm = _check_input_norm(input_norm)
+        self.register_buffer("pixel_mean", torch.tensor(float(pixel_mean)))
+        self.register_buffer("pixel_std", torch.tensor(float(pixel_std)))
+        self.n_extra = 1 if input_norm == "cell+mean" else 0
+
+    def standardise(self, cells: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The standardised cells and, for ``cell+mean``, the ``(B, 1)``
+        standardised cell means (else None)."""
+        if self.input_norm == "dataset":
+            return (cells - self.pixel_mean) / self.pixel_std, None
+        if not len(cells):  # the std of no cells warns; there is nothing to standardise
+            return cells, cells.new_zeros(0, 1) if self.n_extra else None
+        mean = cells.mean(dim=(2, 3), keepdim=True)
+        std = cells.std(dim=(2, 3), keepdim=True).clamp_min(CELL_STD_FLOOR)
+        extra = (mean.flatten(1) - self.pixel_mean) / self.pixel_std if self.n_extra else None
+        return (cells - mean) / std, extra
 
 
-class TerrainCNN(nn.Module):
+class TerrainCNN(_StandardisedInput):
     """A residual network for small grey cells: a 3x3 stem at full resolution,
     three basic blocks that each halve the resolution (50 -> 25 -> 13 -> 7 px)
     with ``width``, ``2 width``, ``4 width`` channels, global average pooling
@@ -95,27 +106,23 @@ class TerrainCNN(nn.Module):
 
     def __init__(self, n_classes: int, pixel_mean: float = 0.5, pixel_std: float = 0.25, width: int = 16,
                  dropout: float = 0.2, input_norm: str = "dataset"):
-        super().__init__()
-        self.input_norm = _check_input_norm(input_norm)
-        self.register_buffer("pixel_mean", torch.tensor(float(pixel_mean)))
-        self.register_buffer("pixel_std", torch.tensor(float(pixel_std)))
+        super().__init__(pixel_mean, pixel_std, input_norm)
         self.stem = nn.Sequential(nn.Conv2d(1, width, 3, padding=1, bias=False), nn.BatchNorm2d(width),
                                   nn.ReLU(inplace=True))
         self.blocks = nn.Sequential(_BasicBlock(width, width, 2), _BasicBlock(width, 2 * width, 2),
                                     _BasicBlock(2 * width, 4 * width, 2))
-        n_extra = 1 if input_norm == "cell+mean" else 0
-        self.head = nn.Sequential(nn.Dropout(dropout), nn.Linear(4 * width + n_extra, n_classes))
+        self.head = nn.Sequential(nn.Dropout(dropout), nn.Linear(4 * width + self.n_extra, n_classes))
 
     def forward(self, cells: torch.Tensor) -> torch.Tensor:
         """``(B, 1, h, w)`` cells -> ``(B, n_classes)`` logits."""
-        x, extra = _standardise(self, cells)
+        x, extra = self.standardise(cells)
         feats = self.blocks(self.stem(x)).mean(dim=(2, 3))
         if extra is not None:
             feats = torch.cat([feats, extra], dim=1)
         return self.head(feats)
 
 
-class TextureEnergyNet(nn.Module):
+class TextureEnergyNet(_StandardisedInput):
     """A learned filter bank with energy pooling, the CNN counterpart of the
     texture descriptors: ``width`` 7x7 filters, shared over three scales
     (the cell and its 2x and 4x box-averaged versions), each response's log
@@ -129,18 +136,15 @@ class TextureEnergyNet(nn.Module):
 
     def __init__(self, n_classes: int, pixel_mean: float = 0.5, pixel_std: float = 0.25, width: int = 16,
                  dropout: float = 0.2, input_norm: str = "dataset"):
-        super().__init__()
-        self.input_norm = _check_input_norm(input_norm)
-        self.register_buffer("pixel_mean", torch.tensor(float(pixel_mean)))
-        self.register_buffer("pixel_std", torch.tensor(float(pixel_std)))
+        super().__init__(pixel_mean, pixel_std, input_norm)
         self.bank = nn.Conv2d(1, width, 7, padding=3, bias=False)
-        n_feat = 3 * width + (1 if input_norm == "cell+mean" else 0)
+        n_feat = 3 * width + self.n_extra
         self.head = nn.Sequential(nn.BatchNorm1d(n_feat), nn.Linear(n_feat, 2 * width), nn.ReLU(inplace=True),
                                   nn.Dropout(dropout), nn.Linear(2 * width, n_classes))
 
     def forward(self, cells: torch.Tensor) -> torch.Tensor:
         """``(B, 1, h, w)`` cells -> ``(B, n_classes)`` logits."""
-        x, extra = _standardise(self, cells)
+        x, extra = self.standardise(cells)
         feats = []
         for scale in (1, 2, 4):
             view = x if scale == 1 else F.avg_pool2d(x, scale)
