@@ -155,11 +155,11 @@ class MissionReport:
         risk = result.risk
         self.classes = self.classes or list(risk.classes)
         figures = {"overlay": png_bytes(risk_overlay(result.image, risk))}
-        row = getattr(learner, "last_row", None)
-        terrain = getattr(learner, "last_terrain", None)
+        row = learner.last_row if learner is not None else None
+        terrain = learner.last_terrain if learner is not None else None
         # The panel shows the terrain driven on most since the previous shown step
         # (the GUI's "given terrain type"), marked with its latest reading.
-        joined = list(getattr(learner, "joined", []) or [])
+        joined = list(learner.joined) if learner is not None else []
         recent = joined[self._joined_seen:]
         self._joined_seen = len(joined)
         if recent:
@@ -171,15 +171,14 @@ class MissionReport:
             known = [int(v) for v in risk.big.labels.ravel() if v >= 0]
             if known:
                 terrain = risk.classes[max(set(known), key=lambda v: (known.count(v), -v))]
-        model_terrains = list(getattr(model, "terrains", []) or [])
-        if model is not None and terrain in model_terrains:
+        if model is not None and terrain in model.terrains:
             current = (row.pitch, row.slip) if row is not None else None
             figures["slip_slope"] = self._slip_slope_png(k, model, terrain, current)
         self.steps.append(_Step(k, risk.name, self._step_html(k, result, learner, model, terrain, figures), figures))
 
     def _state_table(self, learner, model) -> str:
-        row = getattr(learner, "last_row", None)
-        under = getattr(learner, "last_terrain", None)
+        row = learner.last_row if learner is not None else None
+        under = learner.last_terrain if learner is not None else None
         cells = [("terrain under the rover", html.escape(under) if under else "&ndash;")]
         if row is not None:
             cells += [
@@ -196,9 +195,9 @@ class MissionReport:
             cells.append(("training", "enabled" if learner.learn else "disabled"))
         body = "".join(f"<tr><th>{k}</th><td>{v}</td></tr>" for k, v in cells)
         th = ""
-        if model is not None and hasattr(model, "thresholds"):
+        if model is not None:
             rows = []
-            for t in getattr(model, "terrains", []):
+            for t in model.terrains:
                 l2m, m2h = model.thresholds(t)
                 rows.append(f"<tr><td>{html.escape(t)}</td><td>{_fmt(l2m, '.0f', '&deg;')}</td>"
                             f"<td>{_fmt(m2h, '.0f', '&deg;')}</td></tr>")
@@ -274,9 +273,9 @@ class MissionReport:
         for step in self.steps:
             for kind, png in step.figures.items():
                 (self.fig_dir / f"step_{step.index:03d}_{kind}.png").write_bytes(png)
-        history = list(getattr(learner, "history", []) or [])
+        history = list(learner.history) if learner is not None else []
         hist_pngs = self._history_pngs(history) if history else {}
-        issues = list(getattr(learner, "issues", []) or []) + self.notes
+        issues = (list(learner.issues) if learner is not None else []) + self.notes
         summary = [("steps", len(self.steps))]
         if learner is not None:
             summary += [("samples learned", len(learner.joined)), ("rows not joined", len(learner.unjoined)),
