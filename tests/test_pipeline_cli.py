@@ -5,7 +5,6 @@ import warnings
 
 import numpy as np
 import pytest
-import torch
 
 from asas_torch.cli import main
 from asas_torch.config import Config

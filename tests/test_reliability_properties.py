@@ -139,12 +139,9 @@ cell = st.one_of(
 )
 
 
-@SETTINGS
-@given(header=st.lists(st.sampled_from(["time", "terrain", "pitch", "slip", "sinkage", "roughness", "x", ""]),
-                       max_size=7),
-       rows=st.lists(st.lists(cell, max_size=8), max_size=8),
-       junk=st.binary(max_size=40))
-def test_drive_log_parser_raises_only_its_named_error(tmp_path_factory, header, rows, junk):
+def _fuzzed_csv(tmp_path_factory, name: str, header, rows, junk: bytes):
+    """A CSV of ``header`` and ``rows`` followed by ``junk`` bytes, written to
+    a fresh ``<name>.csv``; returns its path and its bytes."""
     import csv
     import io
 
@@ -153,8 +150,18 @@ def test_drive_log_parser_raises_only_its_named_error(tmp_path_factory, header, 
     w.writerow(header)
     w.writerows(rows)
     data = buf.getvalue().encode("utf-8", "surrogatepass") + junk
-    path = tmp_path_factory.mktemp("log") / "log.csv"
+    path = tmp_path_factory.mktemp(name) / f"{name}.csv"
     path.write_bytes(data)
+    return path, data
+
+
+@SETTINGS
+@given(header=st.lists(st.sampled_from(["time", "terrain", "pitch", "slip", "sinkage", "roughness", "x", ""]),
+                       max_size=7),
+       rows=st.lists(st.lists(cell, max_size=8), max_size=8),
+       junk=st.binary(max_size=40))
+def test_drive_log_parser_raises_only_its_named_error(tmp_path_factory, header, rows, junk):
+    path, data = _fuzzed_csv(tmp_path_factory, "log", header, rows, junk)
     try:
         log = read_log(path, terrains=list(TERRAINS))
     except LogError as exc:
@@ -175,18 +182,9 @@ def test_drive_log_parser_raises_only_its_named_error(tmp_path_factory, header, 
 def test_drive_log_reader_raises_only_its_named_error(tmp_path_factory, header, rows, junk):
     """The drive log of ``asas drive``: the same single error type, and every
     row kept obeys the reading rules of the slip log."""
-    import csv
-    import io
-
     from asas_torch.traffic.logs import read_drive_log
 
-    buf = io.StringIO()
-    w = csv.writer(buf)
-    w.writerow(header)
-    w.writerows(rows)
-    data = buf.getvalue().encode("utf-8", "surrogatepass") + junk
-    path = tmp_path_factory.mktemp("drive") / "drive.csv"
-    path.write_bytes(data)
+    path, data = _fuzzed_csv(tmp_path_factory, "drive", header, rows, junk)
     try:
         kept, issues, rejected = read_drive_log(path, warn=False)
     except LogError as exc:

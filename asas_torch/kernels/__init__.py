@@ -20,7 +20,8 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["fused_cpu", "hog_histograms", "hog_histograms_banded", "banded_rows_apply", "hog_finish", "gabor_mean_magnitudes", "mr8_texton_histograms", "smallest_k_update"]
+__all__ = ["fused_cpu", "hog_histograms", "hog_histograms_banded", "banded_rows_apply", "hog_finish",
+           "gabor_mean_magnitudes", "mr8_texton_histograms", "smallest_k_update"]
 
 
 def fused_cpu(t: torch.Tensor) -> bool:
@@ -29,50 +30,27 @@ def fused_cpu(t: torch.Tensor) -> bool:
     return t.device.type == "cpu" and not (torch.is_grad_enabled() and t.requires_grad)
 
 
-def hog_histograms(*args, **kwargs):
-    """See :func:`asas_torch.kernels.hog.hog_histograms`."""
-    from .hog import hog_histograms as kernel
-
-    return kernel(*args, **kwargs)
-
-
-def hog_histograms_banded(*args, **kwargs):
-    """See :func:`asas_torch.kernels.hog.hog_histograms_banded`."""
-    from .hog import hog_histograms_banded as kernel
-
-    return kernel(*args, **kwargs)
+#: Kernel -> the module that holds it, imported on first use (PEP 562).
+_HOMES = {
+    "hog_histograms": "hog",
+    "hog_histograms_banded": "hog",
+    "banded_rows_apply": "hog",
+    "hog_finish": "hog",
+    "gabor_mean_magnitudes": "gabor",
+    "mr8_texton_histograms": "textons",
+    "smallest_k_update": "select",
+}
 
 
-def banded_rows_apply(*args, **kwargs):
-    """See :func:`asas_torch.kernels.hog.banded_rows_apply`."""
-    from .hog import banded_rows_apply as kernel
+def __getattr__(name: str):
+    if name not in _HOMES:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    import importlib
 
-    return kernel(*args, **kwargs)
-
-
-def hog_finish(*args, **kwargs):
-    """See :func:`asas_torch.kernels.hog.hog_finish`."""
-    from .hog import hog_finish as kernel
-
-    return kernel(*args, **kwargs)
+    kernel = getattr(importlib.import_module(f".{_HOMES[name]}", __name__), name)
+    globals()[name] = kernel  # later lookups skip this hook
+    return kernel
 
 
-def gabor_mean_magnitudes(*args, **kwargs):
-    """See :func:`asas_torch.kernels.gabor.gabor_mean_magnitudes`."""
-    from .gabor import gabor_mean_magnitudes as kernel
-
-    return kernel(*args, **kwargs)
-
-
-def mr8_texton_histograms(*args, **kwargs):
-    """See :func:`asas_torch.kernels.textons.mr8_texton_histograms`."""
-    from .textons import mr8_texton_histograms as kernel
-
-    return kernel(*args, **kwargs)
-
-
-def smallest_k_update(*args, **kwargs):
-    """See :func:`asas_torch.kernels.select.smallest_k_update`."""
-    from .select import smallest_k_update as kernel
-
-    return kernel(*args, **kwargs)
+def __dir__():
+    return sorted(__all__)
