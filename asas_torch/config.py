@@ -77,7 +77,10 @@ class DescriptorConfig:
     #: "fused": the descriptors named in ``parts``, concatenated with
     #: per-block scaling (asas_torch/descriptors/fused.py).
     name: Literal["hog", "gist", "textons", "fused"] = "hog"
-    scales: list[float] = field(default_factory=lambda: [1.0, 2.0, 4.0, 6.0])
+    #: Sigmas of HOG and GIST: 1, 2, 4, chosen on the sol-range split
+    #: (issue 12; the thesis's 1, 2, 4, 6 scores 1.7 points less with HOG
+    #: there and on the later sols, and the same +-0.4 with GIST).
+    scales: list[float] = field(default_factory=lambda: [1.0, 2.0, 4.0])
     n_orientations: int = 8
     #: Rotational invariance for HOG and GIST: none / local / global.
     ri: Literal["none", "local", "global"] = "local"
@@ -99,6 +102,12 @@ class DescriptorConfig:
     #: HOG magnitude per scale: "mean" divides each scale's 8 bins by its
     #: pixel count (resolution-independent); "sum" keeps the thesis's sums.
     hog_magnitude: Literal["mean", "sum"] = "mean"
+    #: HOG mirror symmetry: each scale's bins averaged with their reflection
+    #: (bin j with bin -j), which is the mean of the descriptors of the cell
+    #: and of its mirror image, so a cell and its mirror image match. Chosen
+    #: on the sol-range split (issue 12); libraries from before the field
+    #: were built without it (False).
+    hog_mirror: bool = True
     #: Convolution path for the filter banks: "auto" picks the fastest
     #: measured path (GIST: separable Gabor rows/columns; MR8: FFT), or force
     #: one ("separable" applies to GIST only).
@@ -126,8 +135,10 @@ class ClassifierConfig:
 
     #: Neighbours of the k-NN. The thesis's 25 was arbitrary (its future
     #: work); 15 scored best in 5-fold CV grouped by scene on the Mars cells
-    #: (docs/results/sweep_defaults.md; 25 is 0.4 points lower).
-    k: int = 15
+    #: (docs/results/sweep_defaults.md); with issue 12's HOG (sigmas 1, 2, 4,
+    #: mirror symmetry) the leave-sol-range-out CV chose 5 (79.4 % against
+    #: 79.0 % for 15; docs/results/sweep_defaults_sol_range.md).
+    k: int = 5
     #: "fixed" uses each rule's threshold; "adaptive" learns thresholds from
     #: the library and re-learns them when it changes; "none" disables IT.
     intensity_thresholding: Literal["none", "fixed", "adaptive"] = "adaptive"
@@ -142,12 +153,12 @@ class ClassifierConfig:
     #: per-class average accuracy) or "youden" (best intensity separation of
     #: the rule's two classes). See docs/classification.md.
     adaptive_rule: Literal["loo", "youden"] = "loo"
-    #: Multi-class SVM (thesis future work) on standardised descriptors.
-    #: (linear, C = 3 scored best in grouped CV; docs/results/sweep_defaults.md)
-    #: Re-chosen on leave-sol-range-out CV (docs/results/sweep_defaults_sol_range.md):
-    #: rbf, C = 1 (82.3 %) over linear, C = 3 (81.4 %; the panorama sweep's choice).
-    svm_kernel: Literal["rbf", "linear", "poly"] = "rbf"
-    svm_C: float = 1.0
+    #: Multi-class SVM (thesis future work) on standardised descriptors,
+    #: chosen on leave-sol-range-out CV (docs/results/sweep_defaults_sol_range.md):
+    #: with issue 12's HOG, linear, C = 0.3 (83.3 %) over rbf, C = 1 (82.8 %,
+    #: the choice for the thesis's HOG).
+    svm_kernel: Literal["rbf", "linear", "poly"] = "linear"
+    svm_C: float = 0.3
     #: Calibration of predict_proba in ``asas eval`` (asas_torch/classify/calibration.py):
     #: isotonic measured the lowest ECE on the sol-range split (docs/results/calibration_sol_split.md).
     calibration: Literal["none", "temperature", "isotonic"] = "isotonic"

@@ -9,7 +9,7 @@ preprocess:
   intensity_normalization: none
 descriptor:
   name: hog
-  scales: [1.0, 2.0, 4.0, 6.0]
+  scales: [1.0, 2.0, 4.0]
   n_orientations: 8
   ri: local
   normalize: none
@@ -22,11 +22,13 @@ descriptor:
   seed: 0
   chunk_size: 2048
   hog_magnitude: mean
+  # HOG bins averaged with their mirror image's (cell and mirror image match)
+  hog_mirror: true
   conv: auto
   kmeans_iters: 100
   parts: [hog, gist, textons]
 classifier:
-  k: 15
+  k: 5
   intensity_thresholding: adaptive
   it_rules:
   - source: gravel
@@ -36,8 +38,8 @@ classifier:
   chunk_size: 8192
   fifo_capacity: 0
   adaptive_rule: loo
-  svm_kernel: rbf
-  svm_C: 1.0
+  svm_kernel: linear
+  svm_C: 0.3
   calibration: isotonic
 traffic:
   terrains: [bedrock, gravel, sand]

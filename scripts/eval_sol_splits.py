@@ -10,11 +10,11 @@ sols before the cut, test on the rest; the cut leaves about 30 % of the cells
 as test with every class on both sides) and ``scene`` (5-fold CV grouped by
 panorama; only for the descriptors without a learned dictionary unless
 ``--all-scene``: Textons refit their dictionary per fold, about a minute each
-on 2 cores). Classifier settings are the config defaults (k = 15, adaptive
-IT gravel->bedrock by loo, SVM rbf C = 1).
+on 2 cores). Classifier settings are the config defaults (k, adaptive IT
+gravel->bedrock by loo, the SVM's kernel and C; the page names them).
 
 Usage:
-    python scripts/eval_sol_splits.py [--data ../shared/data/mars] [--out docs/results] [--only hog,...]
+    python scripts/eval_sol_splits.py [--data ../shared/data/mars] [--out docs/results] [--only hog,...] [--merge]
 """
 
 from __future__ import annotations
@@ -32,7 +32,11 @@ CLASSES = ["sand", "bedrock", "gravel"]
 METHODS = ("nn", "knn", "knn_it_fixed", "knn_it_adaptive", "svm", "svm_it_adaptive")
 VARIANTS = {
     "hog": {"name": "hog"},
+    # the thesis's settings, which were the defaults before issue 12 chose
+    # sigmas 1, 2, 4 and HOG mirror symmetry on the sol-range split
+    "hog (thesis: sigmas 1,2,4,6, no mirror)": {"name": "hog", "scales": [1.0, 2.0, 4.0, 6.0], "hog_mirror": False},
     "gist": {"name": "gist"},
+    "gist (thesis: sigmas 1,2,4,6)": {"name": "gist", "scales": [1.0, 2.0, 4.0, 6.0]},
     "textons": {"name": "textons"},
     "fused hog+gist": {"name": "fused", "parts": ["hog", "gist"]},
     "fused hog+textons": {"name": "fused", "parts": ["hog", "textons"]},
@@ -50,6 +54,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=str(ROOT / "docs" / "results"))
     ap.add_argument("--only", help="comma-separated variant names (default: all)")
     ap.add_argument("--all-scene", action="store_true", help="also the panorama CV of the Textons variants")
+    ap.add_argument("--merge", action="store_true",
+                    help="with --only: keep the other variants' results from OUT/features_sol_split.json "
+                         "(for variants whose config did not change) and rewrite the pages from all of them")
     ap.add_argument("--speed", action="store_true",
                     help="only measure each variant's describe rate (fitted on all cells, best of 2 passes "
                          "over the 2,976 cells, one process) -> OUT/features_speed.md")
@@ -70,7 +77,17 @@ def main(argv=None) -> int:
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     results = {}
+    stored = out / "features_sol_split.json"
+    if args.merge and stored.exists():
+        old = json.loads(stored.read_text())
+        keep = {key: m for key, m in old.items() if key.split("|")[0] in VARIANTS and key.split("|")[0] not in names}
+        # in VARIANTS order, the re-run ones where they belong
+        for name in VARIANTS:
+            results.update({key: keep[key] for key in keep if key.split("|")[0] == name})
+        print(f"kept from {stored.name}: {sorted({k.split('|')[0] for k in keep})}", flush=True)
     for name in names:
+        if name not in VARIANTS:
+            ap.error(f"--only: unknown variant {name!r}; expected some of {', '.join(VARIANTS)}")
         dcfg = VARIANTS[name]
         protos = ["sol-range", "sol"]
         if "textons" not in name or args.all_scene:
@@ -89,12 +106,14 @@ def main(argv=None) -> int:
             print(f"{name} {proto} ({m['wall_s']:.0f} s): " + ", ".join(
                 f"{k} {pct(v['average'])}" for k, v in m["methods"].items()), flush=True)
             (out / "features_sol_split.json").write_text(json.dumps(results, indent=1, default=str))
+    order = {name: i for i, name in enumerate(VARIANTS)}
+    results = dict(sorted(results.items(), key=lambda kv: order[kv[0].split("|")[0]]))
     md = ["# Methods x descriptors on the sol splits and the panorama grouping", "",
           f"{len(cells)} Mars cells ({', '.join(f'{c} {n}' for c, n in cells.counts().items())}). "
           "Pooled per-class average accuracy (%), minimum class in brackets; `sol-range`: 5-fold "
           "leave-sol-range-out CV; `sol`: train on the earlier sols, test on the later ones; `scene`: 5-fold CV "
-          "grouped by panorama. k = 15, IT gravel->bedrock (fixed 0.56 / adaptive loo), SVM rbf C = 1 "
-          "(the defaults). cells/s: descriptor (one pass) / k-NN+IT adaptive / SVM prediction, 2 shared cores. "
+          f"grouped by panorama. k = {cfg.k}, IT gravel->bedrock (fixed 0.56 / adaptive loo), SVM "
+          f"{cfg.svm_kernel} C = {cfg.svm_C:g} (the defaults). cells/s: descriptor (one pass) / k-NN+IT adaptive / SVM prediction, 2 shared cores. "
           "Command: `python scripts/eval_sol_splits.py`.", "",
           "| descriptor | protocol | " + " | ".join(METHODS) + " | descriptor cells/s | k-NN+IT cells/s | SVM cells/s |",
           "|---|---|" + "---|" * (len(METHODS) + 3)]

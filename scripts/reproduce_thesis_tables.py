@@ -63,6 +63,14 @@ THESIS = {
 }
 
 
+def thesis(cfg: dict) -> dict:
+    """A descriptor config on the thesis's settings where the project's
+    defaults moved (issue 12: sigmas 1, 2, 4 and HOG mirror symmetry): the
+    tables reproduce the thesis's experiments, so its 1, 2, 4, 6 and no
+    mirror symmetry stay, unless a table varies them."""
+    return {"scales": [1.0, 2.0, 4.0, 6.0], "hog_mirror": False, **cfg}
+
+
 def pct(x) -> str:
     return "-" if x is None else f"{100 * x:.0f}"
 
@@ -132,7 +140,7 @@ def main(argv=None) -> int:
                 # largest window that does is 4.8 sigma.
                 cfg["window"] = 4.8
                 note = " (window 4.8 sigma)"
-            m = cross_validate(cells, cfg, CLASSES, methods=("nn",), **kw)
+            m = cross_validate(cells, thesis(cfg), CLASSES, methods=("nn",), **kw)
             o = ours(m)
             t = THESIS[tid][label]
             tavg = sum(t) / 3
@@ -153,7 +161,7 @@ def main(argv=None) -> int:
         grid = {}
         for ri in ("none", "local", "global"):
             for lam in lams:
-                m = cross_validate(cells, {"name": "gist", "wavelength": lam, "ri": ri}, CLASSES, methods=("nn",), **kw)
+                m = cross_validate(cells, thesis({"name": "gist", "wavelength": lam, "ri": ri}), CLASSES, methods=("nn",), **kw)
                 grid[(ri, lam)] = ours(m)
                 print(f"[3-7] {ri} {lam}: {[pct(x) for x in grid[(ri, lam)]]}")
         results["3-7"] = {f"{ri}/{lam}": v for (ri, lam), v in grid.items()}
@@ -172,7 +180,7 @@ def main(argv=None) -> int:
                    "| RI | bedrock | gravel | sand | average | minimum |", "|---|---|---|---|---|---|"])
         res = {}
         for ri in ("none", "local", "global"):
-            m = cross_validate(cells, {"name": "hog", "ri": ri, "normalize": hnorm}, CLASSES, methods=("nn",), **kw)
+            m = cross_validate(cells, thesis({"name": "hog", "ri": ri, "normalize": hnorm}), CLASSES, methods=("nn",), **kw)
             o = ours(m)
             t = THESIS["11"][ri]
             res[ri] = o
@@ -196,7 +204,7 @@ def main(argv=None) -> int:
         res = {}
         for dname, cfg in descs:
             t0 = time.perf_counter()
-            m = cross_validate(cells, cfg, CLASSES, methods=methods, k=int(chosen["k"]), it_rules=rules,
+            m = cross_validate(cells, thesis(cfg), CLASSES, methods=methods, k=int(chosen["k"]), it_rules=rules,
                                adaptive_rule="loo", svm_kernel=chosen["svm_kernel"], svm_C=float(chosen["svm_C"]), **kw)
             res[dname] = m
             th14, th16 = THESIS["14"][dname], THESIS["16"][dname]

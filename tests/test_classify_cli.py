@@ -36,7 +36,7 @@ def test_library_build_records_provenance(hog_library):
 
     lib = TerrainLibrary.load(hog_library)
     assert lib.counts() == {"sand": 40, "bedrock": 40, "gravel": 40}
-    assert lib.descriptor_config["name"] == "hog" and lib.dim == 32
+    assert lib.descriptor_config["name"] == "hog" and lib.dim == 24
     assert len(lib.provenance["manifest_sha256"]) == 64
     assert 0.0 < lib.reference_mean < 1.0
 

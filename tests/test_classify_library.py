@@ -191,16 +191,51 @@ def test_old_library_with_dense_mode_is_refused_naming_the_field(tmp_path):
         TerrainLibrary(torch.zeros(1, 2), [0], [0.5], ["a"], descriptor_config={"name": "gist", "mode": "dense"})
 
 
+def test_version_2_library_without_hog_mirror_is_described_without_it(tmp_path, monkeypatch):
+    """Libraries written before issue 12 (format_version 2) were built
+    without mirror symmetry: a stored config that lacks ``hog_mirror`` reads
+    as False there, and as today's default (True) from version 3 on."""
+    import dataclasses
+
+    import asas_torch.classify.library as library_module
+    from asas_torch.classify.classifier import descriptor_for
+    from asas_torch.config import DescriptorConfig
+
+    old = dataclasses.asdict(DescriptorConfig(scales=[1.0, 2.0, 4.0, 6.0]))
+    del old["hog_mirror"]  # the full config as build() stored it before the field existed
+    lib = TerrainLibrary(torch.zeros(3, 32), [0, 1, 2], [0.2, 0.5, 0.8], CLASSES, descriptor_config=old)
+    assert "hog_mirror" not in lib.descriptor_config  # in memory: the default, as any partial config
+    monkeypatch.setattr(library_module, "FORMAT_VERSION", 2)
+    v2 = lib.save(tmp_path / "v2.pt")
+    monkeypatch.undo()
+    v3 = lib.save(tmp_path / "v3.pt")
+    back2, back3 = TerrainLibrary.load(v2), TerrainLibrary.load(v3)
+    assert back2.descriptor_config["hog_mirror"] is False and "hog_mirror" not in back3.descriptor_config
+    assert descriptor_for(back2).mirror is False and descriptor_for(back3).mirror is True
+    cells = torch.rand(2, 1, 50, 50, generator=torch.Generator().manual_seed(6))
+    assert not torch.allclose(descriptor_for(back2)(cells), descriptor_for(back3)(cells))
+    # asked for today's defaults (mirror on), the version-2 library is refused naming the field
+    with pytest.raises(LibraryError, match="another descriptor config.*hog_mirror: False vs True"):
+        TerrainLibrary.load(v2, descriptor_config={**old, "hog_mirror": True})
+
+
 @pytest.mark.parametrize("name", ["hog", "gist", "textons"])
-def test_shipped_libraries_store_cell_mode_and_load(name):
+def test_shipped_libraries_load_with_the_default_config(name):
+    import dataclasses
     from pathlib import Path
 
     from asas_torch.classify.classifier import descriptor_for
+    from asas_torch.config import DescriptorConfig
 
     path = Path(__file__).resolve().parents[1] / "checkpoints" / f"{name}.pt"
-    # The shipped files predate the removal and are not re-saved (checksums).
-    assert torch.load(path, weights_only=False)["descriptor_config"]["mode"] == "cell"
+    raw = torch.load(path, weights_only=False)
+    if raw["format_version"] < 3:
+        # textons.pt predates the removal of dense mode and is not re-saved (checksums)
+        assert raw["descriptor_config"]["mode"] == "cell"
     lib = TerrainLibrary.load(path)
     assert "mode" not in lib.descriptor_config
+    # built with today's defaults (hog.pt and gist.pt were rebuilt for issue 12's sigmas and mirror
+    # symmetry), so a run with the default config accepts them
+    TerrainLibrary.load(path, descriptor_config=dataclasses.asdict(DescriptorConfig(name=name)))
     cells = torch.rand(2, 1, 50, 50, generator=torch.Generator().manual_seed(6))
     assert descriptor_for(lib)(cells).shape == (2, lib.dim)

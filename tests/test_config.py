@@ -22,12 +22,14 @@ def test_defaults_are_the_thesis_choices():
     cfg = Config()
     assert cfg.preprocess.far_field_fraction == 0.4
     assert cfg.preprocess.cell_size == 50
-    assert cfg.descriptor.scales == [1.0, 2.0, 4.0, 6.0]
+    # sigmas and mirror symmetry: chosen on the sol-range split (issue 12,
+    # docs/results/generalisation_ideas.md), not the thesis's 1, 2, 4, 6.
+    assert cfg.descriptor.scales == [1.0, 2.0, 4.0] and cfg.descriptor.hog_mirror is True
     assert cfg.descriptor.n_orientations == 8
     assert cfg.descriptor.ri == "local"
     # k and intensity normalisation: chosen by grouped CV on the Mars cells
     # (docs/results/sweep_defaults.md), not the thesis's 25 / per-image.
-    assert cfg.classifier.k == 15
+    assert cfg.classifier.k == 5  # re-chosen on the sol-range split with issue 12's HOG
     assert cfg.preprocess.intensity_normalization == "none"
     assert cfg.traffic.queue_size == 20
     assert cfg.pipeline.big_grid == 3

@@ -53,7 +53,7 @@ class TestGISTDevice:
         cpu = GIST()(x)
         m = GIST().to(dev(device))
         out = m(put(x, device))
-        assert out.device == dev(device) and out.dtype == torch.float32 and out.shape == (3, 32)
+        assert out.device == dev(device) and out.dtype == torch.float32 and out.shape == (3, 24)
         torch.testing.assert_close(out.detach().cpu(), cpu, rtol=1e-5, atol=1e-7)
 
     @pytest.mark.parametrize("conv", ["auto", "direct", "fft", "separable"])
@@ -70,7 +70,7 @@ class TestGISTDevice:
         img = torch.from_numpy(textured_cells(1, size=120, seed=12))[:, None][..., :100, :]
         cpu = GIST().describe_image(img, 50)
         out = GIST().to(dev(device)).describe_image(put(img, device), 50)
-        assert out.device == dev(device) and out.shape == (1, 2, 2, 32)
+        assert out.device == dev(device) and out.shape == (1, 2, 2, 24)
         torch.testing.assert_close(out.detach().cpu(), cpu, rtol=1e-9, atol=1e-12)
 
 

@@ -19,18 +19,18 @@ def cells():
 class TestFused:
     def test_smoke_and_cardinality(self, cells):
         d = Fused(["hog", "gist"]).fit(cells)
-        assert d.out_dim == 64 and d(cells[:3]).shape == (3, 64)
-        assert d(cells[:0]).shape == (0, 64)
+        assert d.out_dim == 48 and d(cells[:3]).shape == (3, 48)
+        assert d(cells[:0]).shape == (0, 48)
 
     def test_blocks_are_the_standardised_single_descriptors(self, cells):
         d = Fused(["hog", "gist"]).fit(cells)
         out = d(cells)
-        for raw, sl in ((HOG()(cells), slice(0, 32)), (GIST()(cells), slice(32, 64))):
+        for raw, sl in ((HOG()(cells), slice(0, 24)), (GIST()(cells), slice(24, 48))):
             mu, sd = raw.mean(0), raw.std(0)
-            ref = (raw - mu) / sd / math.sqrt(32)
+            ref = (raw - mu) / sd / math.sqrt(24)
             torch.testing.assert_close(out[:, sl], ref, rtol=1e-4, atol=1e-5)
         # Each block carries the same total variance on the training cells: 1.
-        for sl in (slice(0, 32), slice(32, 64)):
+        for sl in (slice(0, 24), slice(24, 48)):
             assert out[:, sl].var(0).sum().item() == pytest.approx(1.0, rel=1e-4)
 
     def test_textons_part_is_fitted_with_the_fusion(self, cells):
@@ -39,7 +39,7 @@ class TestFused:
         with pytest.raises(NotFittedError, match="fit"):
             d(cells)
         d.fit(cells)
-        assert d.is_fitted and d(cells).shape == (24, 36)
+        assert d.is_fitted and d(cells).shape == (24, 28)
 
     def test_config_round_trip_and_state_dict(self, cells):
         d = build_descriptor({"name": "fused", "parts": ["hog", "gist"]}).fit(cells)

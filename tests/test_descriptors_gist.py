@@ -20,7 +20,7 @@ def ref_kernel(sigma, theta, lam, window=6.0):
     return env * np.exp(2j * np.pi * (x * np.cos(theta) + y * np.sin(theta)) / lam)
 
 
-def ref_gist(cell, scales=(1, 2, 4, 6), n=8, wavelength="2sigma", ri="local"):
+def ref_gist(cell, scales=(1, 2, 4), n=8, wavelength="2sigma", ri="local"):
     """One cell with scipy.ndimage.convolve (mirror borders), mean |response|."""
     hists = []
     for s in scales:
@@ -61,7 +61,8 @@ class TestGaborBank:
 
 class TestGISTReference:
     @pytest.mark.parametrize(
-        "kw", [dict(), dict(ri="none", wavelength="8"), dict(ri="global", wavelength="4sigma")]
+        "kw", [dict(), dict(ri="none", wavelength="8"), dict(ri="global", wavelength="4sigma"),
+               dict(scales=(1, 2, 4, 6))]  # the thesis's sigmas
     )
     def test_matches_reference(self, kw):
         cells = textured_cells(2, seed=1)
@@ -161,7 +162,7 @@ class TestGISTInvariance:
         # A constant c stays constant under mirror padding, so each bin is
         # c * |sum of the kernel| (the Gabor's small DC part), exactly.
         d = GIST(ri="none")(torch.full((1, 1, 50, 50), 0.5, dtype=torch.float64)).numpy()[0]
-        expected = [0.5 * abs(ref_kernel(s, j * np.pi / 8, 2 * s).sum()) for s in (1, 2, 4, 6) for j in range(8)]
+        expected = [0.5 * abs(ref_kernel(s, j * np.pi / 8, 2 * s).sum()) for s in (1, 2, 4) for j in range(8)]
         np.testing.assert_allclose(d, expected, rtol=1e-6)
 
 
@@ -169,17 +170,19 @@ class TestGISTModule:
     def test_shape_function_module(self):
         x = torch.rand(3, 1, 40, 40)
         m = GIST()
-        assert m(x).shape == (3, 32) and m.out_dim == 32 and m.min_size == 37
+        assert m(x).shape == (3, 24) and m.out_dim == 24 and m.min_size == 25
         assert torch.equal(m(x), gist(x))
-        assert m.kernels.shape == (32, 37, 37) and not any(True for _ in m.parameters())
+        assert m.kernels.shape == (24, 25, 25) and not any(True for _ in m.parameters())
         # nothing registered that the module would not compute with
         assert not any(True for _ in m.buffers()) and m.state_dict() == {}
         # the bank as built: scale 1 (7x7) in the centre of the zero-padded stack
-        np.testing.assert_array_equal(m.kernels[:8, 15:22, 15:22].numpy(), gabor_bank((1.0,), 8, "2sigma")[0])
+        np.testing.assert_array_equal(m.kernels[:8, 9:16, 9:16].numpy(), gabor_bank((1.0,), 8, "2sigma")[0])
 
     def test_too_small_and_bad_options(self):
         with pytest.raises(DescriptorInputError, match=r"smaller than the largest filter support 37x37"):
-            GIST()(torch.rand(2, 1, 30, 30))
+            GIST(scales=(1, 2, 4, 6))(torch.rand(2, 1, 30, 30))
+        with pytest.raises(DescriptorInputError, match=r"smaller than the largest filter support 25x25"):
+            GIST()(torch.rand(2, 1, 20, 20))
         with pytest.raises(ValueError, match="wavelength='3sigma'"):
             GIST(wavelength="3sigma")
 

@@ -7,13 +7,13 @@ import pytest
 import torch
 from skimage.transform import resize as sk_resize
 
-from asas_torch.descriptors import HOG, DescriptorInputError, hog, rotate_invariant
+from asas_torch.descriptors import HOG, DescriptorInputError, hog, mirror_symmetric, rotate_invariant
 from asas_torch.descriptors.hog import hog_scale_sizes
 from _textures import textured_cells
 
 
-def ref_hog(cell, scales=(1, 2, 4, 6), n=8, ri="local", normalize="none", resize="1/sigma", magnitude="mean"):
-    """One cell, the thesis's algorithm written plainly (numpy + skimage)."""
+def _ref_bins(cell, scales, n, ri, resize, magnitude):
+    """One cell's rotated bins, ``(S, n)``, the thesis's algorithm written plainly (numpy + skimage)."""
     width = 180.0 / n
     hists = []
     for s, m in zip(scales, hog_scale_sizes(cell.shape[0], scales, resize)):
@@ -32,7 +32,16 @@ def ref_hog(cell, scales=(1, 2, 4, 6), n=8, ri="local", normalize="none", resize
         h = np.stack([np.roll(r, -int(np.argmax(r))) for r in h])
     elif ri == "global":
         h = np.roll(h, -int(np.argmax(h.sum(0))), axis=1)
-    d = h.ravel()
+    return h
+
+
+def ref_hog(cell, scales=(1, 2, 4), n=8, ri="local", normalize="none", resize="1/sigma", magnitude="mean",
+            mirror=True):
+    """The reference descriptor; ``mirror``: the mean of the cell's and its
+    mirror image's (the definition, not the bin reflection the code uses)."""
+    d = _ref_bins(cell, scales, n, ri, resize, magnitude).ravel()
+    if mirror:
+        d = (d + _ref_bins(cell[:, ::-1].copy(), scales, n, ri, resize, magnitude).ravel()) / 2
     if normalize == "l1":
         d = d / max(d.sum(), 1e-12)
     elif normalize == "l2":
@@ -67,6 +76,9 @@ class TestHOGReference:
             dict(normalize="l2", resize="0.5/sigma"),
             dict(magnitude="sum", ri="none"),
             dict(scales=(0.5, 1, 1.5, 2)),
+            dict(mirror=False),
+            dict(mirror=False, ri="none", scales=(1, 2, 4, 6)),  # the thesis's HOG
+            dict(mirror=False, ri="global", normalize="l2"),
         ],
     )
     def test_matches_reference_float64(self, kw):
@@ -81,7 +93,7 @@ class TestHOGReference:
     def test_other_orientation_counts(self, n):
         cells = textured_cells(2, seed=7)
         ours = hog(torch.from_numpy(cells)[:, None], n_orientations=n).numpy()
-        assert ours.shape == (2, 4 * n)
+        assert ours.shape == (2, 3 * n)
         for i, c in enumerate(cells):
             ref = ref_hog(c, n=n)
             assert rel_err(ours[i] / ours[i].sum(), ref / ref.sum()) < 1e-4
@@ -113,8 +125,13 @@ class TestHOGReference:
         for deg, expected_bin in [(0, 0), (22.5, 1), (45, 2), (90, 4), (157.5, 7), (175, 0), (-45, 6), (-30, 7)]:
             a = math.radians(deg)
             img = (xx * math.cos(a) + yy * math.sin(a)) / 200 + 0.5
-            d = hog(torch.from_numpy(img)[None, None], scales=(1,), ri="none")
+            d = hog(torch.from_numpy(img)[None, None], scales=(1,), ri="none", mirror=False)
             assert int(d[0].argmax()) == expected_bin, deg
+            # Mirror symmetry halves that bin's mass onto its reflection -k.
+            m = hog(torch.from_numpy(img)[None, None], scales=(1,), ri="none")[0]
+            assert m[expected_bin].item() == pytest.approx(m[-expected_bin % 8].item(), rel=1e-6)
+            assert (m[expected_bin] + m[-expected_bin % 8]).item() == pytest.approx(
+                d[0, expected_bin].item() * (1 if expected_bin % 4 else 2), rel=1e-6)
 
 
 def orientation_sums(img, n):
@@ -167,9 +184,10 @@ class TestHOGKernel:
         with pytest.raises(ValueError, match="at least 2x2"):
             hog_histograms([torch.rand(4, 1, 5)], 8, [1.0])
 
+    @pytest.mark.parametrize("mirror", [False, True])
     @pytest.mark.parametrize("ri", ["none", "local", "global"])
     @pytest.mark.parametrize("constant_scale", [-1, 0, 2])
-    def test_finish_equals_torch_ops(self, ri, constant_scale):
+    def test_finish_equals_torch_ops(self, ri, constant_scale, mirror):
         from asas_torch.kernels import hog_finish
 
         g = torch.Generator().manual_seed(3)
@@ -181,8 +199,9 @@ class TestHOGKernel:
             want = h.clone()
             if constant_scale >= 0:
                 want[want[:, constant_scale].sum(1) == 0] = 0.0
-            want = rotate_invariant(want, ri).flatten(1)
-            got = hog_finish(h, constant_scale, ri)
+            want = rotate_invariant(want, ri)
+            want = (mirror_symmetric(want) if mirror else want).flatten(1)
+            got = hog_finish(h, constant_scale, ri, mirror)
             assert got.dtype == dtype and torch.equal(got, want)
             assert (got[5].abs().sum() == 0) == (constant_scale == 2)
         with pytest.raises(ValueError, match="ri='both'"):
@@ -262,6 +281,29 @@ class TestHOGInvariance:
         a, b = m(torch.from_numpy(cells).float()[:, None]), m(torch.from_numpy(rot).float()[:, None])
         assert rel_err(b.numpy(), a.numpy()) > 0.05
 
+    @pytest.mark.parametrize("ri", ["none", "local", "global"])
+    def test_mirror_image_gives_the_same_descriptor(self, ri):
+        cells = torch.from_numpy(textured_cells(4, seed=8)).float()[:, None]
+        for flip in ((3,), (2,)):  # left-right and up-down
+            a, b = HOG(ri=ri)(cells), HOG(ri=ri)(cells.flip(flip))
+            assert rel_err(b.numpy(), a.numpy()) < 1e-5
+            a, b = HOG(ri=ri, mirror=False)(cells), HOG(ri=ri, mirror=False)(cells.flip(flip))
+            assert rel_err(b.numpy(), a.numpy()) > 0.05
+
+    def test_local_ri_with_mirror_is_invariant_to_all_eight_symmetries(self):
+        cells = torch.from_numpy(textured_cells(3, seed=9)).float()[:, None]
+        base = HOG()(cells)
+        for k in range(4):
+            for flip in (False, True):
+                v = torch.rot90(cells, k, (2, 3))
+                v = v.flip(3) if flip else v
+                assert rel_err(HOG()(v.contiguous()).numpy(), base.numpy()) < 1e-4
+
+    def test_mirror_symmetric_hand_made(self):
+        h = torch.tensor([[[4.0, 2, 0, 0], [1, 0, 3, 5]]])
+        # bin j with bin -j mod 4: 0 and 2 are their own reflections, 1 <-> 3
+        assert mirror_symmetric(h).tolist() == [[[4, 1, 0, 1], [1, 2.5, 3, 2.5]]]
+
     def test_rot90_global_ri(self):
         cells = textured_cells(3, seed=4)
         rot = np.stack([np.rot90(c, 3) for c in cells]).copy()
@@ -295,7 +337,7 @@ class TestHOGModule:
     def test_shape_and_module_equals_function(self):
         x = torch.rand(5, 1, 50, 50)
         m = HOG(ri="global", normalize="l2")
-        assert m(x).shape == (5, 32) and m.out_dim == 32
+        assert m(x).shape == (5, 24) and m.out_dim == 24
         assert torch.equal(m(x), hog(x, ri="global", normalize="l2"))
 
     def test_non_contiguous_input(self):

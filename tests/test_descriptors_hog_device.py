@@ -27,11 +27,11 @@ class TestHOGDevice:
 
         m = HOG().to(device)
         bufs = dict(m.named_buffers())
-        assert set(bufs) == {"resize_rows_1", "resize_rows_2", "resize_rows_3", "resize_cols"}
+        assert set(bufs) == {"resize_rows_1", "resize_rows_2", "resize_cols"}
         assert all(b.device.type == device and b.dtype == torch.float64 for b in bufs.values())
         assert m.state_dict() == {}  # they follow from the options; checkpoints stay as they were
         np.testing.assert_array_equal(bufs["resize_rows_2"].cpu().numpy(), resize_matrix(50, 12))
-        cols = np.concatenate([resize_matrix(50, k) for k in (25, 12, 8)]).T
+        cols = np.concatenate([resize_matrix(50, k) for k in (25, 12)]).T
         np.testing.assert_array_equal(bufs["resize_cols"].cpu().numpy(), cols)
 
     def test_float64_parity(self, device):
@@ -77,7 +77,9 @@ class TestHOGDevice:
 
 
 def test_bad_cell_size():
-    with pytest.raises(ValueError, match="cell_size: expected an integer of at least 18"):
+    with pytest.raises(ValueError, match="cell_size: expected an integer of at least 12"):
         HOG(cell_size=10)
+    with pytest.raises(ValueError, match="cell_size: expected an integer of at least 18"):
+        HOG(scales=(1, 2, 4, 6), cell_size=17)
     with pytest.raises(ValueError, match="cell_size"):
         HOG(cell_size=50.0)

@@ -56,7 +56,7 @@ class TestRegistry:
         root = Path(__file__).resolve().parents[1] / "configs" / "descriptors"
         for name, cls in [("hog", HOG), ("gist", GIST), ("textons", Textons)]:
             d = build_descriptor(root / f"{name}.yaml")
-            assert isinstance(d, cls) and d.out_dim == 32
+            assert isinstance(d, cls) and d.out_dim == (24 if name in ("hog", "gist") else 32)
             assert d.config == build_descriptor(d.config).config
 
     def test_config_round_trip_same_numbers(self, descriptors):
@@ -133,7 +133,7 @@ class TestBadInput:
         with pytest.raises(DescriptorInputError, match="NaN or inf"):
             d(bad)
         with pytest.raises(DescriptorInputError, match="smaller than the largest filter support"):
-            d(torch.rand(2, 1, 12, 12))
+            d(torch.rand(2, 1, 10, 10))
         assert d(torch.rand(0, 1, 50, 50)).shape == (0, d.out_dim)
 
     def test_errors_are_value_errors(self):

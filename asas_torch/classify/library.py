@@ -18,10 +18,12 @@ cells join them on that device, and :meth:`save` writes CPU copies.
 
 Saved files are checked checkpoints (:mod:`asas_torch.checkpoint_io`):
 ``torch.save`` dicts with ``format = "asas-terrain-library"`` and
-``format_version`` 2, a content SHA-256 over every tensor and field and a
+``format_version`` 3, a content SHA-256 over every tensor and field and a
 file SHA-256 trailer; they load with ``weights_only=True`` and any flipped
-byte is refused with :class:`LibraryError` naming the file. Version-1 files
-(no checksums) still load, with an
+byte is refused with :class:`LibraryError` naming the file. Version 3 only
+changes what a descriptor config without ``hog_mirror`` means (today's
+default; before it, no mirror symmetry: :func:`migrate_descriptor_config`).
+Version-1 files (no checksums) still load, with an
 :class:`~asas_torch.checkpoint_io.UncheckedCheckpointWarning`; re-save them
 (``TerrainLibrary.load(p).save(p)``) to add the checksums.
 """
@@ -40,9 +42,9 @@ __all__ = ["LibraryError", "KLargerThanLibraryWarning", "TerrainLibrary", "FORMA
            "migrate_descriptor_config"]
 
 FORMAT = "asas-terrain-library"
-FORMAT_VERSION = 2
+FORMAT_VERSION = 3
 #: Versions this code reads (1: before checksums, loaded with a warning).
-READABLE_VERSIONS = (1, 2)
+READABLE_VERSIONS = (1, 2, 3)
 
 
 class LibraryError(ValueError):
@@ -75,8 +77,12 @@ def _config_dict(config: Any) -> dict | None:
     raise ValueError(f"descriptor_config: expected a dataclass or dict, got {type(config).__name__}")
 
 
-def migrate_descriptor_config(cfg: dict | None, where: str = "library") -> dict | None:
+def migrate_descriptor_config(cfg: dict | None, where: str = "library",
+                              format_version: int = FORMAT_VERSION) -> dict | None:
     """A stored descriptor config in today's fields (the one migration of them).
+
+    Fields that were added later take the value that every library stored
+    before them was built with.
 
     ``mode`` ("cell" or "dense") was removed with dense mode (issue 13,
     ``docs/descriptors.md``, "Whole images: per-cell only"). Every library written
@@ -84,10 +90,21 @@ def migrate_descriptor_config(cfg: dict | None, where: str = "library") -> dict 
     the field is dropped. Any other value names features no descriptor can
     compute any more, so the library is refused.
 
+    ``hog_mirror`` came with issue 12's new HOG defaults and library
+    ``format_version`` 3: a library written before (``format_version`` < 3)
+    was built without mirror symmetry, so a config of one that lacks the
+    field reads as ``False``; from version 3 on a missing field means the
+    default, as in any config. (``scales`` needs no such rule: the stored
+    configs of ``build`` name every field.)
+
     Raises:
         LibraryError: ``mode`` is anything but ``"cell"``.
     """
-    if not cfg or "mode" not in cfg:
+    if not cfg:
+        return cfg
+    if format_version < 3 and "hog_mirror" not in cfg:
+        cfg = {**cfg, "hog_mirror": False}
+    if "mode" not in cfg:
         return cfg
     cfg = dict(cfg)
     mode = cfg.pop("mode")
@@ -429,7 +446,7 @@ class TerrainLibrary(nn.Module):
             data["labels"],
             data["intensities"],
             data["classes"],
-            descriptor_config=migrate_descriptor_config(data.get("descriptor_config"), str(path)),
+            descriptor_config=migrate_descriptor_config(data.get("descriptor_config"), str(path), version),
             descriptor_state=data.get("descriptor_state") or {},
             reference_mean=data.get("reference_mean"),
             provenance=data.get("provenance") or {},

@@ -17,7 +17,7 @@ from ._checks import DescriptorInputError, NotFittedError
 from .gist import GIST, gist
 from .hog import HOG, hog
 from .registry import DESCRIPTORS, build_descriptor, describe, register_descriptor
-from .rotation import rotate_invariant
+from .rotation import mirror_symmetric, rotate_invariant
 from .textons import MR8, TextonDictionary, Textons, mr8_responses, texton_histogram
 
 __all__ = [
@@ -34,6 +34,7 @@ __all__ = [
     "mr8_responses",
     "texton_histogram",
     "rotate_invariant",
+    "mirror_symmetric",
     "tile_cells",
     "DESCRIPTORS",
     "build_descriptor",

@@ -18,7 +18,13 @@ from .batching import batch_size, memory_batches
 from .filters import FFTBank, correlate_direct, correlate_fft, correlation_matrix, fft_bank_for, gabor_bank
 from .rotation import RI_MODES, rotate_invariant
 
-__all__ = ["GIST", "gist", "WAVELENGTHS", "CONV_MODES"]
+__all__ = ["GIST", "gist", "GIST_SCALES", "WAVELENGTHS", "CONV_MODES"]
+
+#: The default sigmas: 1, 2, 4, shared with HOG (DescriptorConfig.scales).
+#: The thesis's 1, 2, 4, 6 (tables 2, 8) scored the same within 0.4 points on
+#: the sol-range, sol and scene protocols (k-NN, k-NN+IT, SVM; issue 12) at
+#: about twice the cost (sigma 6 has the largest Gabor kernels).
+GIST_SCALES = (1.0, 2.0, 4.0)
 
 WAVELENGTHS = ("4", "8", "16", "2sigma", "4sigma")
 CONV_MODES = ("auto", "direct", "fft", "separable")
@@ -259,7 +265,7 @@ def _gabor_mean_magnitude(cells: torch.Tensor, scale: _GaborScale, conv: str) ->
 
 def gist(
     cells: torch.Tensor,
-    scales=(1.0, 2.0, 4.0, 6.0),
+    scales=GIST_SCALES,
     n_orientations: int = 8,
     wavelength: str = "2sigma",
     ri: str = "local",
@@ -328,7 +334,7 @@ class GIST(Descriptor):
 
     def __init__(
         self,
-        scales=(1.0, 2.0, 4.0, 6.0),
+        scales=GIST_SCALES,
         n_orientations: int = 8,
         wavelength: str = "2sigma",
         ri: str = "local",

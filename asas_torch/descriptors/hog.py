@@ -20,13 +20,18 @@ from asas_torch.kernels import fused_cpu
 from ._base import Descriptor
 from ._checks import check_cells, check_option, check_scales
 from .filters import resize_matrix
-from .rotation import RI_MODES, rotate_invariant
+from .rotation import RI_MODES, mirror_symmetric, rotate_invariant
 
-__all__ = ["HOG", "hog", "hog_scale_sizes", "NORMALIZE_MODES", "RESIZE_MODES", "MAGNITUDE_MODES"]
+__all__ = ["HOG", "hog", "hog_scale_sizes", "HOG_SCALES", "NORMALIZE_MODES", "RESIZE_MODES", "MAGNITUDE_MODES"]
 
 NORMALIZE_MODES = ("none", "l1", "l2")
 RESIZE_MODES = ("1/sigma", "0.5/sigma")
 MAGNITUDE_MODES = ("mean", "sum")
+
+#: The default sigmas: 1, 2, 4, chosen on the sol-range split (issue 12,
+#: docs/results/generalisation_ideas.md: +1.7 points there against the
+#: thesis's 1, 2, 4, 6, and 10 % cheaper); DescriptorConfig's default too.
+HOG_SCALES = (1.0, 2.0, 4.0)
 
 
 def _factor(sigma: float, resize: str) -> float:
@@ -68,6 +73,11 @@ def _resize_plan(h: int, w: int, scales: tuple, resize: str) -> _ResizePlan:
     cols = [resize_matrix(w, ws[s]) for s, same in enumerate(identity) if not same]
     cols_all = np.ascontiguousarray(np.concatenate(cols, 0).T) if cols else np.zeros((w, 0))
     return _ResizePlan(rows, cols_all, tuple(c.shape[0] for c in cols), identity)
+
+
+def _check_mirror(mirror) -> None:
+    if not isinstance(mirror, bool):
+        raise ValueError(f"mirror: expected True or False, got {mirror!r}")
 
 
 def _on(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -114,8 +124,9 @@ def _hog_block(x, rows, cols_all, widths, identity, n_orientations, magnitude):
     return torch.stack([_orientation_hist_torch(s, n_orientations) * f for s, f in zip(smalls, factors)], 1)
 
 
-def _hog_descriptors(cells, rows, cols, plan, n_orientations, magnitude, ri):
-    """``(B, 1, h, w)`` checked cells -> ``(B, S * K)`` rotated bins, with the
+def _hog_descriptors(cells, rows, cols, plan, n_orientations, magnitude, ri, mirror):
+    """``(B, 1, h, w)`` checked cells -> ``(B, S * K)`` rotated (and, with
+    ``mirror``, mirror-symmetrised) bins, with the
     resize matrices ``rows`` (one per resized scale) and ``cols`` (stacked),
     any device and dtype: they are moved to the cells' device and dtype."""
     dtype = torch.float64 if cells.dtype == torch.float64 else torch.float32
@@ -137,12 +148,13 @@ def _hog_descriptors(cells, rows, cols, plan, n_orientations, magnitude, ri):
     if fused_cpu(hist):
         from asas_torch.kernels import hog_finish
 
-        return hog_finish(hist, constant_scale, ri)  # both in one pass (0.5 us per cell in torch ops)
+        return hog_finish(hist, constant_scale, ri, mirror)  # all in one pass (0.5 us per cell in torch ops)
     if constant_scale >= 0:
         constant = hist[:, constant_scale].sum(1) == 0
         if bool(constant.any()):
             hist = hist.masked_fill(constant[:, None, None], 0.0)
-    return rotate_invariant(hist, ri).flatten(1)
+    hist = rotate_invariant(hist, ri)
+    return (mirror_symmetric(hist) if mirror else hist).flatten(1)
 
 
 def _gradients(img: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -191,12 +203,13 @@ def _orientation_hist_torch(img: torch.Tensor, n_orientations: int) -> torch.Ten
 
 def hog(
     cells: torch.Tensor,
-    scales=(1.0, 2.0, 4.0, 6.0),
+    scales=HOG_SCALES,
     n_orientations: int = 8,
     ri: str = "local",
     normalize: str = "none",
     resize: str = "1/sigma",
     magnitude: str = "mean",
+    mirror: bool = True,
     _checked: bool = False,
     _ops=None,
 ) -> torch.Tensor:
@@ -208,24 +221,28 @@ def hog(
     ``atan2(dy, dx)`` folded into ``[0, 180)``, with ``n_orientations``
     centralised bins (bin ``k`` centred at ``k * 180 / n`` deg, bin 0 wrapping
     around 180). ``magnitude="mean"`` divides each scale's bins by its pixel
-    count; then rotational invariance and normalisation over all bins.
+    count; then rotational invariance, mirror symmetry and normalisation
+    over all bins.
 
     Args:
         cells: ``(B, 1, h, w)`` float cells in [0, 1].
-        scales: sigmas (thesis: 1, 2, 4, 6).
+        scales: sigmas (default :data:`HOG_SCALES`, 1, 2, 4; thesis: 1, 2, 4, 6).
         n_orientations: bins per scale (8).
         ri: "none", "local" or "global" (see :mod:`.rotation`).
         normalize: "none", "l1" or "l2" over the whole descriptor (zero
             descriptors stay zero).
         resize: "1/sigma" (3.4.2 sizes) or "0.5/sigma" (3.2.2 text).
         magnitude: "mean" (per-pixel mean per scale) or "sum".
+        mirror: average each scale's bins with their reflection, which is
+            the mean of the descriptors of the cell and its mirror image
+            (:func:`~asas_torch.descriptors.rotation.mirror_symmetric`).
 
     Returns:
         ``(B, len(scales) * n_orientations)`` float32.
 
     Example:
         >>> hog(torch.rand(4, 1, 50, 50)).shape
-        torch.Size([4, 32])
+        torch.Size([4, 24])
 
     References:
         Thesis 3.2.2.
@@ -236,6 +253,7 @@ def hog(
         check_option("normalize", normalize, NORMALIZE_MODES)
         check_option("resize", resize, RESIZE_MODES)
         check_option("magnitude", magnitude, MAGNITUDE_MODES)
+        _check_mirror(mirror)
         cells = check_cells(cells, hog_min_size(scales, resize), "hog")
     b, _, h, w = cells.shape
     if b == 0:
@@ -243,7 +261,7 @@ def hog(
     if _ops is None:
         plan = _resize_plan(h, w, tuple(scales), resize)
         _ops = [torch.from_numpy(r) for r in plan.rows.values()], torch.from_numpy(plan.cols), plan
-    desc = _hog_descriptors(cells, *_ops, n_orientations, magnitude, ri)
+    desc = _hog_descriptors(cells, *_ops, n_orientations, magnitude, ri, mirror)
     if normalize == "l1":
         desc = desc / desc.sum(1, keepdim=True).clamp_min(1e-12)
     elif normalize == "l2":
@@ -252,7 +270,7 @@ def hog(
 
 
 class HOG(Descriptor):
-    """Simplified HOG as a module: ``(B, 1, h, w) -> (B, 32)``.
+    """Simplified HOG as a module: ``(B, 1, h, w) -> (B, 8 * len(scales))``.
 
     Args: as :func:`hog`, and ``cell_size``, the cell side whose resize
     matrices the module holds as buffers (default 50, the thesis's cells).
@@ -267,20 +285,21 @@ class HOG(Descriptor):
 
     Example:
         >>> HOG(ri="local")(torch.rand(2, 1, 50, 50)).shape
-        torch.Size([2, 32])
+        torch.Size([2, 24])
     """
 
     name = "hog"
 
     def __init__(
         self,
-        scales=(1.0, 2.0, 4.0, 6.0),
+        scales=HOG_SCALES,
         n_orientations: int = 8,
         ri: str = "local",
         normalize: str = "none",
         resize: str = "1/sigma",
         magnitude: str = "mean",
         cell_size: int = 50,
+        mirror: bool = True,
     ):
         super().__init__()
         self.scales = check_scales(scales)
@@ -290,6 +309,8 @@ class HOG(Descriptor):
         check_option("normalize", normalize, NORMALIZE_MODES)
         check_option("resize", resize, RESIZE_MODES)
         check_option("magnitude", magnitude, MAGNITUDE_MODES)
+        _check_mirror(mirror)
+        self.mirror = mirror
         self.n_orientations, self.ri, self.normalize = n_orientations, ri, normalize
         self.resize, self.magnitude = resize, magnitude
         self.out_dim = len(self.scales) * n_orientations
@@ -313,20 +334,21 @@ class HOG(Descriptor):
 
         return DescriptorConfig(
             name="hog", scales=list(self.scales), n_orientations=self.n_orientations, ri=self.ri,
-            normalize=self.normalize, resize=self.resize, hog_magnitude=self.magnitude,
+            normalize=self.normalize, resize=self.resize, hog_magnitude=self.magnitude, hog_mirror=self.mirror,
         )
 
     @classmethod
     def from_config(cls, cfg) -> "HOG":
-        return cls(cfg.scales, cfg.n_orientations, cfg.ri, cfg.normalize, cfg.resize, cfg.hog_magnitude)
+        return cls(cfg.scales, cfg.n_orientations, cfg.ri, cfg.normalize, cfg.resize, cfg.hog_magnitude,
+                   mirror=cfg.hog_mirror)
 
     def _describe(self, cells):
         ops = None
         if cells.shape[-2:] == (self.cell_size, self.cell_size):
             ops = [getattr(self, f"resize_rows_{s}") for s in self._plan.rows], self.resize_cols, self._plan
         return hog(cells, self.scales, self.n_orientations, self.ri, self.normalize, self.resize, self.magnitude,
-                   _checked=True, _ops=ops)
+                   self.mirror, _checked=True, _ops=ops)
 
     def _repr_fields(self):
         return dict(scales=self.scales, n_orientations=self.n_orientations, ri=self.ri, normalize=self.normalize,
-                    resize=self.resize, magnitude=self.magnitude)
+                    resize=self.resize, magnitude=self.magnitude, mirror=self.mirror)

@@ -10,6 +10,15 @@ by circularly rolling each scale's ``n`` bins:
 
 Ties pick the first maximal bin (as ``numpy.argmax``), so a constant histogram
 is left unrolled.
+
+Mirror symmetry (:func:`mirror_symmetric`): mirroring a cell maps an edge at
+``theta`` to ``-theta`` (mod 180), so with centralised bins bin ``j`` goes to
+bin ``-j mod n``; after a local or global roll (whose reference bin goes to
+0) the same holds. Averaging each scale's bins with their reflection is
+therefore the mean of the descriptors of the cell and of its mirror image,
+computed from one histogram (checked against the mirrored cells in
+``tests/test_descriptors_hog.py``). With the 90-degree rotations that RI
+absorbs, it is the mean over all 8 symmetries of the square.
 """
 
 from __future__ import annotations
@@ -18,7 +27,7 @@ import torch
 
 from ._checks import check_option
 
-__all__ = ["RI_MODES", "rotate_invariant"]
+__all__ = ["RI_MODES", "rotate_invariant", "mirror_symmetric"]
 
 RI_MODES = ("none", "local", "global")
 
@@ -48,3 +57,21 @@ def rotate_invariant(hist: torch.Tensor, ri: str = "local") -> torch.Tensor:
         shift = hist.sum(dim=1).argmax(dim=-1)[:, None, None].expand(-1, hist.shape[1], 1)
     idx = (shift + torch.arange(n, device=hist.device)) % n
     return torch.gather(hist, -1, idx)
+
+
+def mirror_symmetric(hist: torch.Tensor) -> torch.Tensor:
+    """Each scale's bins averaged with their reflection (bin ``j`` with ``-j mod n``).
+
+    Args:
+        hist: ``(B, S, n)`` histograms with centralised bins, rolled or not.
+
+    Returns:
+        ``(B, S, n)``, invariant to mirroring the cell (see the module text).
+
+    Example:
+        >>> mirror_symmetric(torch.tensor([[[4., 2., 0., 0.]]])).tolist()
+        [[[4.0, 1.0, 0.0, 1.0]]]
+    """
+    n = hist.shape[-1]
+    reflected = (-torch.arange(n, device=hist.device)) % n
+    return (hist + hist[..., reflected]) * 0.5

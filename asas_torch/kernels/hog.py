@@ -323,11 +323,13 @@ def hog_histograms_banded(cells, columns, rows, widths, identity, n_orientations
 
 
 @numba.njit(**OPTS)
-def _finish(hist, constant_scale, ri, out):  # pragma: no cover - compiled
+def _finish(hist, constant_scale, ri, mirror, out):  # pragma: no cover - compiled
     # hist (B, S, K) -> out (B, S * K): a cell whose bins at constant_scale
     # are all zero (a constant cell, see the descriptor) is zeroed; then the
     # bins of each scale are rolled left by the first maximal bin (local) or
-    # that of the sums over the scales (global, summed in scale order).
+    # that of the sums over the scales (global, summed in scale order); with
+    # mirror, bin k and bin -k mod K of each scale both become (a + b) * 0.5,
+    # as descriptors.rotation.mirror_symmetric computes them.
     n_cells, n_scales, k_count = hist.shape
     for i in range(n_cells):
         h = hist[i]
@@ -359,16 +361,23 @@ def _finish(hist, constant_scale, ri, out):  # pragma: no cover - compiled
             for k in range(k_count):
                 j = k + shift
                 o[base + k] = h[s, j - k_count if j >= k_count else j]
+            if mirror:
+                for k in range(1, (k_count + 1) // 2):
+                    both = (o[base + k] + o[base + k_count - k]) * 0.5
+                    o[base + k] = both
+                    o[base + k_count - k] = both
 
 
-def hog_finish(hist: torch.Tensor, constant_scale: int, ri: str) -> torch.Tensor:
-    """Zero the constant cells and apply rotational invariance, in one pass.
+def hog_finish(hist: torch.Tensor, constant_scale: int, ri: str, mirror: bool = False) -> torch.Tensor:
+    """Zero the constant cells, apply rotational invariance and (``mirror``)
+    mirror symmetry, in one pass.
 
     Args:
         hist: ``(B, S, K)`` CPU histograms (:func:`hog_histograms`).
         constant_scale: the scale whose all-zero bins mark a constant cell
             (the cell's own size), or -1 for none.
         ri: "none", "local" or "global" (ties: the first maximal bin).
+        mirror: average each scale's bins with their reflection.
 
     Returns:
         ``(B, S * K)``: the same numbers as zeroing those cells, then
@@ -378,7 +387,7 @@ def hog_finish(hist: torch.Tensor, constant_scale: int, ri: str) -> torch.Tensor
         raise ValueError(f"ri={ri!r}: expected one of {', '.join(RI_CODES)}")
     h = np.ascontiguousarray(hist.detach().numpy())
     out = np.empty((h.shape[0], h.shape[1] * h.shape[2]), h.dtype)
-    _finish(h, int(constant_scale), RI_CODES[ri], out)
+    _finish(h, int(constant_scale), RI_CODES[ri], bool(mirror), out)
     return torch.from_numpy(out)
 
 

@@ -8,7 +8,6 @@ descriptor:
   - 1.0
   - 2.0
   - 4.0
-  - 6.0
   n_orientations: 8
   ri: local
   normalize: none
@@ -22,13 +21,17 @@ descriptor:
   - 2.0
   - 4.0
   seed: 0
-  mode: cell
   chunk_size: 2048
   hog_magnitude: mean
+  hog_mirror: true
   conv: auto
   kmeans_iters: 100
+  parts:
+  - hog
+  - gist
+  - textons
 classifier:
-  k: 15
+  k: 5
   intensity_thresholding: adaptive
   it_rules:
   - source: gravel
@@ -42,7 +45,8 @@ classifier:
   fifo_capacity: 0
   adaptive_rule: loo
   svm_kernel: linear
-  svm_C: 3.0
+  svm_C: 0.3
+  calibration: isotonic
 traffic:
   terrains:
   - bedrock
@@ -68,4 +72,14 @@ pipeline:
   camera_focal_px: 600.0
   camera_tilt_deg: 30.0
   position_tolerance: 0.5
+  high_risk_probability: 0.5
+read:
+  pds_scaling: auto
+  stretch_percentiles:
+  - 1.0
+  - 99.0
+  stretch_range:
+  - 0.0
+  - 1.0
+  max_pixels: 50000000
 seed: 0

@@ -8,7 +8,6 @@ descriptor:
   - 1.0
   - 2.0
   - 4.0
-  - 6.0
   n_orientations: 8
   ri: local
   normalize: none
@@ -22,9 +21,9 @@ descriptor:
   - 2.0
   - 4.0
   seed: 0
-  mode: cell
   chunk_size: 2048
   hog_magnitude: mean
+  hog_mirror: true
   conv: auto
   kmeans_iters: 100
   parts:
@@ -32,7 +31,7 @@ descriptor:
   - gist
   - textons
 classifier:
-  k: 15
+  k: 5
   intensity_thresholding: adaptive
   it_rules:
   - source: gravel
@@ -45,8 +44,8 @@ classifier:
   chunk_size: 8192
   fifo_capacity: 0
   adaptive_rule: loo
-  svm_kernel: rbf
-  svm_C: 1.0
+  svm_kernel: linear
+  svm_C: 0.3
   calibration: isotonic
 traffic:
   terrains:

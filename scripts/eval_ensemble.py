@@ -1,0 +1,401 @@
+"""Ensembles of the CNN and the SVMs on the sol splits (issue 12).
+
+Each protocol's training cells train, fold by fold and with nothing from the
+test cells: the CNN exactly as ``scripts/cnn_variants.py`` trains its default
+variant (``cell``: at most 20 epochs, validation on whole held-out training
+sols, seed 0), the SVM (config defaults, rbf C = 1) on default HOG and on
+fused HOG + Textons (fitted on the training cells), and k-NN + adaptive IT on
+HOG; the probabilities (``predict_proba``, as ``asas eval``'s
+``method_probas`` gives them) of every test cell are cached, so the report
+needs no retraining. Ensembles are equal-weight averages of the members'
+probabilities, or majority votes (no weight is tuned), scored like every
+other page: pooled per-class average accuracy and minimum class, confusions
+summed over folds. The page adds how much the members' errors overlap and an
+oracle: the best weights chosen on the test cells, an upper bound on any
+tuned weighting (not a result).
+
+Protocols: ``sol-range`` (the 5 folds of ``asas eval --folds 5 --group-by
+sol-range``) and ``sol`` (``asas eval --split sol``: train on the sols before
+the cut ``selection.sol_split`` chooses, test on the rest).
+
+Usage:
+    python scripts/eval_ensemble.py                # train what is not cached, measure speed, write the page
+    python scripts/eval_ensemble.py --report       # the page from the cache only
+    python scripts/eval_ensemble.py --quick        # 2 CNN epochs, one fold each, to runs/ensemble/quick
+
+Writes ``runs/ensemble/<protocol>/fold<i>/<method>.npz`` (test probabilities
+and the method's own predictions; ``runs/`` is git-ignored, the page's JSON
+keeps every confusion), ``runs/ensemble/speed.json`` and
+``docs/results/ensemble_sol_split.md`` and ``.json`` (``--quick``: all under
+``runs/ensemble/quick``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+
+import cnn_variants  # noqa: E402
+from asas_torch.classify.evaluate import EvalSetup, describe_cells, method_probas  # noqa: E402
+from asas_torch.classify.metrics import confusion_matrix, summarize  # noqa: E402
+from asas_torch.classify.selection import sol_range_folds, sol_split  # noqa: E402
+from asas_torch.classify.thresholding import THESIS_JPL_THRESHOLD  # noqa: E402
+from asas_torch.config import ClassifierConfig  # noqa: E402
+from asas_torch.data.cells import LabelledCells  # noqa: E402
+from asas_torch.data.dataset import CellFolder  # noqa: E402
+
+CLASSES = cnn_variants.CLASSES
+PROTOCOLS = ("sol-range", "sol")
+DESCRIPTORS = {"hog": {"name": "hog"}, "hog_textons": {"name": "fused", "parts": ["hog", "textons"]}}
+LABELS = {"cnn": "CNN", "cnn_tta": "CNN TTA", "svm_hog": "SVM(hog)", "svm_hog_textons": "SVM(hog+textons)",
+          "knn_it_hog": "k-NN+IT(hog)"}
+#: Single methods, the equal-weight averages of probabilities ("mean") and
+#: majority votes of the members' argmax (ties to the larger mean
+#: probability; "vote": free of the members' probability scales).
+ROWS = [("mean", m) for m in [
+    ("cnn",), ("cnn_tta",), ("svm_hog",), ("svm_hog_textons",), ("knn_it_hog",),
+    ("svm_hog", "svm_hog_textons"), ("cnn", "svm_hog"), ("cnn", "svm_hog_textons"),
+    ("cnn", "svm_hog", "svm_hog_textons"), ("cnn_tta", "svm_hog"), ("cnn_tta", "svm_hog_textons"),
+    ("cnn_tta", "svm_hog", "svm_hog_textons"), ("cnn", "svm_hog", "svm_hog_textons", "knn_it_hog")]] + [
+    ("vote", ("cnn", "svm_hog", "svm_hog_textons")), ("vote", ("cnn_tta", "svm_hog", "svm_hog_textons")),
+    ("vote", ("cnn", "svm_hog", "svm_hog_textons", "knn_it_hog"))]
+
+
+def row_name(rule: str, members) -> str:
+    names = [LABELS[m] for m in members]
+    return " + ".join(names) if rule == "mean" else "vote of " + ", ".join(names)
+
+
+def combine(rule: str, probas) -> np.ndarray:
+    """Predicted labels of the members' ``(N, C)`` probabilities."""
+    mean = np.mean(probas, axis=0)
+    if rule == "mean":
+        return mean.argmax(1)
+    votes = sum(np.eye(mean.shape[1])[p.argmax(1)] for p in probas)
+    return (votes + 1e-3 * mean).argmax(1)
+
+
+def folds(cells: LabelledCells, protocol: str):
+    """``[(train_index, test_index)]`` and a description of the protocol."""
+    if protocol == "sol":
+        tr, te, cut = sol_split(cells.sols, cells.labels)
+        return [(tr, te)], f"train sols < {cut} ({len(tr)} cells), test sols >= {cut} ({len(te)} cells)"
+    pairs, ranges = sol_range_folds(cells.sols, 5)
+    return pairs, "test sol ranges " + ", ".join(f"{a}-{b}" for a, b in ranges)
+
+
+def _setup(methods) -> EvalSetup:
+    cfg = ClassifierConfig()
+    rules = [(r.source, r.target, THESIS_JPL_THRESHOLD if r.threshold is None else r.threshold) for r in cfg.it_rules]
+    return EvalSetup(descriptor_factory=None, classes=CLASSES, k=cfg.k, it_rules=rules, svm_kernel=cfg.svm_kernel,
+                     svm_C=cfg.svm_C, adaptive_rule=cfg.adaptive_rule, methods=methods)
+
+
+def _descriptors(name: str, train: LabelledCells, test: LabelledCells):
+    from asas_torch.descriptors.registry import build_descriptor
+
+    desc = build_descriptor(DESCRIPTORS[name])
+    desc = desc.fit(train.cells) or desc
+    return desc, describe_cells(desc, train.cells), describe_cells(desc, test.cells)
+
+
+def _save(path: Path, pred, proba, **extra) -> None:
+    np.savez(path, pred=np.asarray(pred), proba=np.asarray(proba, dtype=np.float32), **extra)
+
+
+def run_fold(train: LabelledCells, test: LabelledCells, out: Path, epochs: int | None) -> None:
+    """Every method of one fold not yet in ``out``."""
+    out.mkdir(parents=True, exist_ok=True)
+    np.save(out / "labels.npy", np.asarray(test.labels))
+    n = len(CLASSES)
+    for name, methods in (("hog", ("svm", "knn_it_adaptive")), ("hog_textons", ("svm",))):
+        if (out / f"svm_{name}.npz").exists():
+            continue
+        t0 = time.perf_counter()
+        _, d_tr, d_te = _descriptors(name, train, test)
+        res = method_probas(_setup(methods), train, d_tr, test, d_te, n, seed=0)
+        if "knn_it_adaptive" in res:
+            _save(out / f"knn_it_{name}.npz", *res["knn_it_adaptive"])
+        _save(out / f"svm_{name}.npz", *res["svm"])  # last: its presence means the part is done
+        print(f"  {name}: {time.perf_counter() - t0:.0f} s", flush=True)
+    if not (out / "cnn_tta.npz").exists():
+        params = dict(cnn_variants.VARIANTS["cell"], **({"epochs": epochs} if epochs else {}))
+        clf, fit_s = cnn_variants._fit(train, params, seed=0)
+        info = {"fit_s": fit_s, "best_epoch": clf.best_epoch_, "epochs_run": clf.epochs_run_}
+        for tta in (False, True):
+            clf.tta = tta
+            proba = clf.predict_proba(test.cells).detach()
+            _save(out / ("cnn_tta.npz" if tta else "cnn.npz"), proba.argmax(1), proba, info=json.dumps(info))
+        print(f"  cnn: fit {fit_s:.0f} s, best epoch {clf.best_epoch_} of {clf.epochs_run_}", flush=True)
+
+
+def score(fold_dirs) -> dict:
+    """``{row name: summary}`` from the cached folds (rows with a member
+    missing in some fold are left out); a single method is scored by the
+    argmax of its probabilities, like the ensembles, and its own ``predict``
+    as ``<method> (own predict)`` (the SVM's one-vs-one vote: the number of
+    ``asas eval``; k-NN's unweighted majority)."""
+    out = {}
+    for rule, row in ROWS:
+        conf = np.zeros((len(CLASSES),) * 2, dtype=np.int64)
+        own = conf.copy()
+        for d in fold_dirs:
+            files = [d / f"{m}.npz" for m in row]
+            if not all(f.exists() for f in files + [d / "labels.npy"]):
+                break
+            y = np.load(d / "labels.npy")
+            data = [np.load(f) for f in files]
+            conf += confusion_matrix(y, combine(rule, [z["proba"] for z in data]), len(CLASSES))
+            own += confusion_matrix(y, data[0]["pred"], len(CLASSES))
+        else:
+            out[row_name(rule, row)] = summarize(conf, CLASSES)
+            if len(row) == 1 and not row[0].startswith("cnn"):
+                out[f"{LABELS[row[0]]} (own predict)"] = summarize(own, CLASSES)
+    return out
+
+
+#: Member sets of the oracle: the best weighted average with the weights
+#: chosen on the test cells themselves (an upper bound, not a method).
+ORACLE = [("cnn", "svm_hog"), ("cnn_tta", "svm_hog"), ("cnn_tta", "svm_hog_textons"),
+          ("cnn_tta", "svm_hog", "svm_hog_textons"), ("cnn_tta", "svm_hog", "svm_hog_textons", "knn_it_hog")]
+
+
+def oracle(fold_dirs, members, steps: int = 10) -> dict | None:
+    """The weights (multiples of 1/``steps``, summing to 1) whose weighted
+    average of probabilities scores the best per-class average on the test
+    cells: how far any tuned weighting could go."""
+    if not all((d / f"{m}.npz").exists() for d in fold_dirs for m in members):
+        return None
+    y = [np.load(d / "labels.npy") for d in fold_dirs]
+    p = [np.stack([np.load(d / f"{m}.npz")["proba"] for m in members]) for d in fold_dirs]
+    grid = [w for w in itertools.product(range(steps + 1), repeat=len(members)) if sum(w) == steps]
+    best = None
+    for w in grid:
+        conf = sum(confusion_matrix(yi, np.tensordot(w, pi, 1).argmax(1), len(CLASSES)) for yi, pi in zip(y, p))
+        m = summarize(conf, CLASSES)
+        if best is None or m["average"] > best["average"]:
+            best = dict(m, weights=[x / steps for x in w])
+    return best
+
+
+PAIRS = [("cnn", "svm_hog"), ("cnn", "svm_hog_textons"), ("svm_hog", "svm_hog_textons"), ("cnn", "knn_it_hog")]
+
+
+def error_overlap(fold_dirs, a: str, b: str) -> dict | None:
+    """How decorrelated two members' errors are, over all test cells: the
+    share each gets wrong, both get wrong, and the correlation (phi) of the
+    two error indicators."""
+    if not all((d / f"{m}.npz").exists() for d in fold_dirs for m in (a, b)):
+        return None
+    y = np.concatenate([np.load(d / "labels.npy") for d in fold_dirs])
+    ea, eb = (np.concatenate([np.load(d / f"{m}.npz")["proba"].argmax(1) for d in fold_dirs]) != y for m in (a, b))
+    return {"a_wrong": float(ea.mean()), "b_wrong": float(eb.mean()), "both_wrong": float((ea & eb).mean()),
+            "phi": float(np.corrcoef(ea, eb)[0, 1])}
+
+
+def speed(cells: LabelledCells, n_cells: int = 512, repeats: int = 5) -> dict:
+    """Prediction cells/s of each part on ``n_cells`` test cells of the sol
+    split (one process; the parts alternate inside each repetition, the
+    median counts): descriptors, and the SVMs and k-NN fitted on the sol
+    split's training cells beforehand; the CNN untrained (its cost does not
+    depend on the weights)."""
+    from asas_torch.classify.cnn_network import ARCHITECTURES
+    from asas_torch.classify.knn import KNNClassifier
+    from asas_torch.classify.svm import SVMClassifier
+
+    cfg = ClassifierConfig()
+    tr, te = folds(cells, "sol")[0][0]
+    train, test = cells.subset(torch.as_tensor(tr)), cells.subset(torch.as_tensor(te[:n_cells]))
+    parts = {}
+    for name in DESCRIPTORS:
+        desc, d_tr, d_te = _descriptors(name, train, test)
+        svm = SVMClassifier(cfg.svm_kernel, cfg.svm_C).fit(d_tr, train.labels, len(CLASSES))
+        parts[f"descriptor {name}"] = lambda desc=desc: describe_cells(desc, test.cells)
+        parts[f"SVM on {name}"] = lambda svm=svm, d=d_te: svm.predict_proba(d)
+        if name == "hog":
+            knn = KNNClassifier(cfg.k, proba_weights="distance").fit(d_tr, train.labels, len(CLASSES))
+            parts["k-NN on hog"] = lambda knn=knn, d=d_te: (knn.predict(d), knn.predict_proba(d))
+    for tta in (False, True):
+        clf = cnn_variants.CNNClassifier(input_norm="cell", tta=tta)
+        clf.model_ = ARCHITECTURES["resnet"](len(CLASSES), input_norm="cell").eval()
+        clf._set_classes(len(CLASSES), CLASSES)
+        parts["CNN TTA" if tta else "CNN"] = lambda clf=clf: clf.predict_proba(test.cells)
+    times = {k: [] for k in parts}
+    for _ in range(repeats):
+        for k, f in parts.items():
+            t0 = time.perf_counter()
+            f()
+            times[k].append(time.perf_counter() - t0)
+    rates = {k: n_cells / float(np.median(t)) for k, t in times.items()}
+    print(rates, flush=True)
+    return {"n_cells": n_cells, "repeats": repeats, "threads": torch.get_num_threads(), "cells_per_s": rates}
+
+
+#: Parts each member needs (the fused descriptor computes its own HOG).
+NEEDS = {"cnn": ["CNN"], "cnn_tta": ["CNN TTA"], "svm_hog": ["descriptor hog", "SVM on hog"],
+         "svm_hog_textons": ["descriptor hog_textons", "SVM on hog_textons"],
+         "knn_it_hog": ["descriptor hog", "k-NN on hog"]}
+
+
+def _rate(members, rates: dict) -> float | None:
+    """cells/s of a row: one over the summed seconds per cell of its parts
+    (a descriptor two members share counted once)."""
+    keys = {v: None for m in members for v in NEEDS[m]}
+    if not rates or any(k not in rates for k in keys):
+        return None
+    return 1.0 / sum(1.0 / rates[k] for k in keys)
+
+
+def _pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.1f}"
+
+
+def _best(r: dict, ensembles: bool) -> str:
+    """The name of the best-average row among ensembles or single methods."""
+    names = [n for n in r if ("+ " in n or n.startswith("vote")) == ensembles]
+    return max(names, key=lambda n: r[n]["average"])
+
+
+def conclusion(results: dict, oracles: dict) -> str:
+    """Whether the target (sol-range average >= 88 %, minimum >= 80 %) is
+    reached; the best ensemble against the best single method per protocol;
+    the oracle bound."""
+    r = results.get("sol-range", {})
+    hit = [n for n, m in r.items() if m["average"] >= 0.88 and m["minimum"] >= 0.80]
+    text = [f"**The target (sol-range average >= 88 %, every class >= 80 %) is {'reached' if hit else 'not reached'}**"
+            + (f" (by {', '.join(hit)})" if hit else "") + "."]
+    for proto, res in results.items():
+        if any("+ " in n for n in res):
+            e, s1 = _best(res, True), _best(res, False)
+            text.append(f"{proto}: the best ensemble, {e}, scores {_pct(res[e]['average'])} % (minimum "
+                        f"{_pct(res[e]['minimum'])} %) against {_pct(res[s1]['average'])} % (minimum "
+                        f"{_pct(res[s1]['minimum'])} %) for the best single method, {s1}.")
+    bound = [o for _, o in oracles.get("sol-range", []) if o is not None]
+    if bound and not hit:
+        o = max(bound, key=lambda o: o["average"])
+        ok = o["average"] >= 0.88 and o["minimum"] >= 0.80
+        text.append(f"The weights chosen on the sol-range test cells themselves {'reach' if ok else 'do not reach'} "
+                    f"it either: {_pct(o['average'])} % (minimum {_pct(o['minimum'])} %)"
+                    + ("." if ok else ", so no tuned weighting of these members can close the gap."))
+    return " ".join(text)
+
+
+def write_report(results: dict, protos: dict, rates: dict, oracles: dict, overlaps: dict, md_path: Path, command: str) -> None:
+    head = "| method | " + " | ".join(f"{p} average | {p} minimum | {p} sand / bedrock / gravel" for p in results)
+    cfg = ClassifierConfig()
+    lines = ["# Ensembles of the CNN and the SVMs on the sol splits (issue 12)", "",
+             "Target of issue 12: per-class average accuracy >= 88 % with every class >= 80 % on the sol-range "
+             "split. Members trained on each fold's training cells only: the CNN as `scripts/cnn_variants.py` "
+             "trains its default variant (`input_norm=\"cell\"`, at most 20 epochs, validation on held-out "
+             f"training sols, seed 0, 1 torch thread), the SVM ({cfg.svm_kernel}, C = {cfg.svm_C:g}, the config "
+             "default) on default HOG and on fused HOG + Textons (dictionary and scaling fitted on the training "
+             f"cells), k-NN + adaptive IT (k = {cfg.k}) on HOG. Ensembles `A + B` average the members' `predict_proba` with equal weights (no "
+             "weight or temperature tuned on anything; the SVM's softmax of decision values is far less "
+             "peaked than the CNN's softmax, so the CNN weighs more where it is sure); `vote of` rows take the "
+             "members' majority (ties to the larger mean probability), free of those scales. Every row, single methods included, predicts the argmax of its "
+             "(averaged) probabilities; `(own predict)` rows give the method's own `predict` (the SVM's "
+             "one-vs-one vote, k-NN's majority: the numbers `asas eval` and docs/results/features_sol_split.json "
+             "report, which they equal; the CNN rows equal the `cell` rows of docs/results/cnn_variants.md). Pooled per-class accuracy (%) over "
+             "the test cells of all folds, confusions summed over folds.", "",
+             *[f"- `{p}`: {d}." for p, d in protos.items()], "",
+             f"Command: `{command}` (probabilities cached per fold under `runs/ensemble/`; "
+             "`--report` rewrites this page from them).", "",
+             head + " | cells/s |", "|---|" + "---|" * (3 * len(results) + 1)]
+    rows = [(n, members) for rule, members in ROWS
+            for n in (row_name(rule, members), *[f"{LABELS[members[0]]} (own predict)"] * (len(members) == 1))
+            if any(n in r for r in results.values())]
+    for n, members in rows:
+        cols = []
+        for r in results.values():
+            m = r.get(n)
+            cols += ["-"] * 3 if m is None else [f"**{_pct(m['average'])}**", _pct(m["minimum"]),
+                                                  " / ".join(_pct(m["per_class"][c]) for c in CLASSES)]
+        rate = _rate(members, rates.get("cells_per_s", {}))
+        lines.append(f"| {n} | " + " | ".join(cols) + f" | {'-' if rate is None else f'{rate:,.0f}'} |")
+    if rates:
+        lines += ["", f"cells/s: prediction on {rates['n_cells']} cells of the sol split's test side, one process, "
+                      f"{rates['threads']} torch thread(s), median of {rates['repeats']} alternating repetitions "
+                      "on 2 shared cores (ratios matter, not the absolute numbers); a row's rate sums its parts' "
+                      "seconds per cell (HOG counted once; the fused descriptor computes its own HOG). Parts: "
+                      + ", ".join(f"{k} {v:,.0f}" for k, v in rates["cells_per_s"].items()) + "."]
+    if oracles:
+        lines += ["", "Oracle: the weighted average whose weights (multiples of 0.1) score best on the *test* "
+                      "cells themselves. An upper bound on what any tuned weighting of these members could "
+                      "give, not a result:", "", "| protocol | weights | average | minimum |", "|---|---|---|---|"]
+        lines += [f"| {p} | {' + '.join(f'{w:g} {LABELS[m]}' for m, w in zip(mem, o['weights']))} | "
+                  f"{_pct(o['average'])} | {_pct(o['minimum'])} |"
+                  for p, od in oracles.items() for mem, o in od if o is not None]
+    if overlaps:
+        lines += ["", "Error overlap (argmax of each member's probabilities, all test cells; phi: correlation of "
+                      "the two members' error indicators, 0 = independent, 1 = the same cells):", "",
+                  "| protocol | members | A wrong | B wrong | both wrong | phi |", "|---|---|---|---|---|---|"]
+        lines += [f"| {p} | {LABELS[a]} / {LABELS[b]} | {_pct(o['a_wrong'])} | {_pct(o['b_wrong'])} | "
+                  f"{_pct(o['both_wrong'])} | {o['phi']:.2f} |"
+                  for p, od in overlaps.items() for (a, b), o in od if o is not None]
+    lines += ["", "## Conclusion", "", conclusion(results, oracles)]
+    md_path.write_text("\n".join(lines) + "\n")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--cells", default=str(ROOT.parent / "shared/data/mars/cells"))
+    ap.add_argument("--protocols", default="sol-range,sol", help="comma-separated: sol-range, sol")
+    ap.add_argument("--cache", default=str(ROOT / "runs/ensemble"))
+    ap.add_argument("--out", default=str(ROOT / "docs/results"), help="folder of the page and its JSON")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default 1, as cnn_variants.py)")
+    ap.add_argument("--quick", action="store_true", help="2 CNN epochs, the first fold only; all under CACHE/quick")
+    ap.add_argument("--report", action="store_true", help="only the page from the cached folds")
+    ap.add_argument("--no-speed", action="store_true", help="keep CACHE/speed.json as it is")
+    args = ap.parse_args(argv)
+    protocols = [p for p in args.protocols.split(",") if p]
+    if any(p not in PROTOCOLS for p in protocols):
+        ap.error(f"--protocols: expected some of {', '.join(PROTOCOLS)}, got {args.protocols!r}")
+    torch.set_num_threads(args.threads)
+    cache, out = Path(args.cache), Path(args.out)
+    if args.quick:
+        cache = out = cache / "quick"
+    cache.mkdir(parents=True, exist_ok=True)
+    out.mkdir(parents=True, exist_ok=True)
+    cells = LabelledCells.from_folder(CellFolder(args.cells, classes=CLASSES))
+    results, protos, oracles, overlaps = {}, {}, {}, {}
+    for proto in protocols:
+        pairs, protos[proto] = folds(cells, proto)
+        pairs = pairs[:1] if args.quick else pairs
+        dirs = [cache / proto / f"fold{i}" for i in range(len(pairs))]
+        for i, ((tr, te), d) in enumerate(zip(pairs, dirs)):
+            if not args.report:
+                print(f"{proto} fold {i + 1}/{len(pairs)}", flush=True)
+                run_fold(cells.subset(torch.as_tensor(tr)), cells.subset(torch.as_tensor(te)), d,
+                         2 if args.quick else None)
+        results[proto] = score(dirs)
+        fits = [json.loads(str(np.load(d / "cnn.npz")["info"]))["fit_s"] for d in dirs if (d / "cnn.npz").exists()]
+        protos[proto] += f"; CNN training {sum(fits):.0f} s over {len(fits)} fold(s)"
+        oracles[proto] = [(m, oracle(dirs, m)) for m in ORACLE]
+        overlaps[proto] = [((a, b), error_overlap(dirs, a, b)) for a, b in PAIRS]
+    speed_path = cache / "speed.json"
+    if not (args.report or args.no_speed):
+        speed_path.write_text(json.dumps(speed(cells), indent=1))
+    rates = json.loads(speed_path.read_text()) if speed_path.exists() else {}
+    command = "python scripts/eval_ensemble.py" + (" --quick" if args.quick else "")
+    write_report(results, protos, rates, oracles, overlaps, out / "ensemble_sol_split.md", command)
+    (out / "ensemble_sol_split.json").write_text(json.dumps(
+        {"protocols": protos, "results": results, "speed": rates,
+         "error_overlap": {p: [{"members": list(m), **(o or {})} for m, o in od] for p, od in overlaps.items()},
+         "oracle": {p: [{"members": list(m), **(o or {})} for m, o in od] for p, od in oracles.items()}}, indent=1))
+    print((out / "ensemble_sol_split.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
