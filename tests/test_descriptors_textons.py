@@ -172,3 +172,83 @@ class TestTextonsKernel:
         # float32 distances summed in another order may flip a near-tie pixel.
         assert (fused - ref).abs().max() <= 2.0 / (50 * 50) + 1e-7
         assert torch.allclose(fused.sum(1), torch.ones(len(cells)))
+
+
+def ref_raw(cell, bank):
+    """Every filter's mirror-padded correlation (scipy fftconvolve), ``(K, h, w)``."""
+    r = bank.shape[-1] // 2
+    padded = np.pad(cell, r, mode="reflect")
+    return np.stack([fftconvolve(padded, k[::-1, ::-1], mode="valid") for k in bank])
+
+
+class TestMirrorPeriod:
+    """The fused CPU path's filtering over the mirror period (mirror_fft):
+    each transform read at mirrored positions gives the mirrored filters."""
+
+    @staticmethod
+    def _responses(cells, mr8):
+        from asas_torch.descriptors.mirror_fft import correlate_mirror_packed, mirror_responses
+
+        h, w = cells.shape[-2:]
+        bank = mr8.mirror_bank(h, w)
+        return mirror_responses(correlate_mirror_packed(cells, bank), bank, h, w).numpy()
+
+    @pytest.mark.parametrize("dtype, tol", [(torch.float32, 1e-6), (torch.float64, 1e-12)])
+    @pytest.mark.parametrize("size", [(50, 50), (52, 61)])
+    def test_all_filters_match_scipy(self, dtype, tol, size):
+        rng = np.random.default_rng(7)
+        cells = textured_cells(2, size=max(size), seed=6)[:, : size[0], : size[1]] + 0.05 * rng.random((2, *size))
+        mr8 = MR8()
+        bank = mr8.mirror_bank(*size)
+        assert bank.n_channels == 7 and bank.size == (2 * size[0] - 2, 2 * size[1] - 2)
+        ours = self._responses(torch.from_numpy(cells)[:, None].to(dtype), mr8)
+        for i, c in enumerate(cells):
+            ref = ref_raw(c, mr8.kernels)
+            assert ours[i].shape == ref.shape
+            assert np.abs(ours[i] - ref).max() / np.abs(ref).max() < tol
+
+    @pytest.mark.parametrize("n_orientations", [4, 5])
+    def test_other_orientation_counts(self, n_orientations):
+        cell = textured_cells(1, seed=8)
+        mr8 = MR8(scales=(1.0, 2.0), n_orientations=n_orientations)
+        ours = self._responses(torch.from_numpy(cell)[:, None], mr8)[0]
+        ref = ref_raw(cell[0], mr8.kernels)
+        assert ours.shape == (2 * 2 * n_orientations + 2, 50, 50)
+        assert np.abs(ours - ref).max() / np.abs(ref).max() < 1e-12
+
+    def test_groups_are_checked(self):
+        from asas_torch.descriptors.mirror_fft import MirrorBank
+
+        kernels = mr8_bank()
+        good = MR8().mirror_groups()
+        bad = [(a, b) for a, b in good]
+        bad[0] = ([1], [19, 5, 23])  # the bar at 30 deg is no mirror image of the edge
+        with pytest.raises(ValueError, match="not in the span"):
+            MirrorBank(kernels, bad, (98, 98))
+        with pytest.raises(ValueError, match="each of the 38 kernels once"):
+            MirrorBank(kernels, good[1:], (98, 98))
+
+    def test_padded_fft_kept_for_large_cells(self):
+        mr8 = MR8()
+        # 50x50: 7 transforms of 98^2 against 19 of 100^2; 300x300: 7 of 598^2 against 19 of 350^2.
+        assert mr8.mirror_bank(50, 50) is not None and mr8.mirror_bank(300, 300) is None
+
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+    def test_fused_paths_agree(self, dtype):
+        cells = torch.from_numpy(textured_cells(40, seed=10))[:, None].to(dtype)
+        t = Textons(n_textons=8, seed=2).fit(cells[:10].float())
+        threads = torch.get_num_threads()
+        with torch.no_grad():
+            mirror = t(cells)
+            try:
+                torch.set_num_threads(1)  # the serial kernel
+                serial = t(cells)
+            finally:
+                torch.set_num_threads(threads)
+            t.mirror_fft = False
+            padded = t(cells)
+        assert torch.equal(serial, mirror)
+        assert mirror.dtype == dtype and mirror.shape == (40, 8)
+        # float32: one pixel may flip at a near-tie; float64: equal.
+        assert (mirror - padded).abs().max() <= (0 if dtype == torch.float64 else 1.0 / 2500 + 1e-7)
+        assert torch.allclose(mirror.sum(1), torch.ones(40, dtype=dtype))

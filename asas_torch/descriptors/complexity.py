@@ -86,10 +86,15 @@ def implemented_ops(descriptor, cell_size: int = 50) -> int:
         return int(total)
     if name == "textons":
         kern = descriptor.mr8.kernels
+        nn = 2 * n * n * descriptor.n_textons * descriptor.textons.shape[1]
+        mirror = descriptor.mr8.mirror_bank(n, n)
+        if mirror is not None:  # the fused CPU path over the mirror period: every transform point is read
+            p, q = mirror.size
+            fft = _fft_flops(p, q) + mirror.n_channels * (6 * p * q + _fft_flops(p, q))
+            return int(fft + 4 * kern.shape[0] * n * n + nn)  # + the views combined, abs, max per filter
         f = fft_size(n + 2 * (kern.shape[-1] // 2))
         packed = (kern.shape[0] + 1) // 2
         fft = _fft_flops(f, f) + packed * (6 * f * f + _fft_flops(f, f) * (1 + n / f) / 2)
-        nn = 2 * n * n * descriptor.n_textons * descriptor.textons.shape[1]
         return int(fft + nn)
     raise ValueError(f"implemented_ops: unknown descriptor {name!r}")
 

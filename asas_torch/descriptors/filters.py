@@ -37,6 +37,7 @@ __all__ = [
     "correlate_direct",
     "correlate_fft",
     "correlate_fft_packed",
+    "circular_correlate",
     "fft_work",
     "fft_bank_for",
     "FFTBank",
@@ -328,22 +329,27 @@ def correlate_fft_packed(x: torch.Tensor, bank: FFTBank, work=None):
         the copy that unpacking costs.
     """
     r = bank.radius
-    double = x.dtype == torch.float64
-    x = x if double else x.to(torch.float32)
+    x = x if x.dtype == torch.float64 else x.to(torch.float32)
     h, w = x.shape[-2:]
     xp = F.pad(x, (r, r, r, r), mode="reflect") if r else x
+    return circular_correlate(xp, bank, work), slice(r, r + h), slice(r, r + w)
+
+
+def circular_correlate(xp: torch.Tensor, bank: FFTBank, work=None) -> torch.Tensor:
+    """Circular correlation of real ``xp (B, 1, H', W')`` (zero-filled to
+    ``bank.size``) with the bank's kernels: ``(B, C, H, W)`` complex, packed
+    as described in :class:`FFTBank`; ``work`` as for :func:`correlate_fft_packed`."""
+    double = xp.dtype == torch.float64
     spec = torch.fft.fft2(xp, s=bank.size)
-    kernel = bank.spectrum_for(x.device, double)
+    kernel = bank.spectrum_for(xp.device, double)
     # One full 2-D inverse on contiguous memory: measured 1.2-1.5x faster per
     # MR8 cell than inverting along the columns, cutting them to the kept
     # ones and then inverting the rows (fewer 1-D transforms, but a strided
     # second pass and twice the allocations).
     if work is None:
-        out = torch.fft.ifft2(spec * kernel)
-    else:
-        b = x.shape[0]
-        out = torch.fft.ifft2(torch.mul(spec, kernel, out=work[0][:b]), out=work[1][:b])
-    return out, slice(r, r + h), slice(r, r + w)
+        return torch.fft.ifft2(spec * kernel)
+    b = xp.shape[0]
+    return torch.fft.ifft2(torch.mul(spec, kernel, out=work[0][:b]), out=work[1][:b])
 
 
 def correlate_fft(x: torch.Tensor, bank: FFTBank) -> torch.Tensor:

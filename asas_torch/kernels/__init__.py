@@ -12,7 +12,8 @@ the tests check the kernels against them (docs/descriptors.md).
 - :func:`hog_histograms`: HOG gradients, magnitudes and binning (:func:`hog_histograms_banded`:
   with the resize's row pass); :func:`hog_finish`: constant cells and rotational invariance.
 - :func:`gabor_mean_magnitudes`: GIST's recombination of separable Gabor responses.
-- :func:`mr8_texton_histograms`: MR8 maxima, nearest texton and counts.
+- :func:`mr8_texton_histograms`: MR8 maxima, nearest texton and counts (:func:`mr8_mirror_histograms`:
+  the same from transforms over the cell's mirror period, each read at four mirrored positions).
 - :func:`smallest_k_update`: the exact running top-k of the k-NN, one distance tile at a time.
 """
 
@@ -21,7 +22,7 @@ from __future__ import annotations
 import torch
 
 __all__ = ["fused_cpu", "hog_histograms", "hog_histograms_banded", "banded_rows_apply", "hog_finish",
-           "gabor_mean_magnitudes", "mr8_texton_histograms", "smallest_k_update"]
+           "gabor_mean_magnitudes", "mr8_texton_histograms", "mr8_mirror_histograms", "smallest_k_update"]
 
 
 def fused_cpu(t: torch.Tensor) -> bool:
@@ -38,6 +39,7 @@ _HOMES = {
     "hog_finish": "hog",
     "gabor_mean_magnitudes": "gabor",
     "mr8_texton_histograms": "textons",
+    "mr8_mirror_histograms": "textons",
     "smallest_k_update": "select",
 }
 

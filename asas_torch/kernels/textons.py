@@ -1,5 +1,10 @@
-"""Fused CPU kernel (Numba) of the MR8 textons: the maximum responses over
+"""Fused CPU kernels (Numba) of the MR8 textons: the maximum responses over
 the orientations, the nearest texton and the histogram, in one pass per cell.
+
+:func:`mr8_texton_histograms` reads the padded FFT outputs (one real filter
+per transform); :func:`mr8_mirror_histograms` the transforms over the mirror
+period, each read at four mirrored positions
+(:mod:`asas_torch.descriptors.mirror_fft`).
 """
 
 from __future__ import annotations
@@ -10,7 +15,7 @@ import torch
 
 from ._common import OPTS, run
 
-__all__ = ['mr8_texton_histograms']
+__all__ = ['mr8_texton_histograms', 'mr8_mirror_histograms']
 
 
 @numba.njit(**OPTS)
@@ -19,7 +24,7 @@ def _cell_textons(raw, c, row0, col0, h, w, n_oriented, n_orient, textons, half_
     # raw: (B, C, H, W, 2) float view of the packed complex responses; real
     # filter q is part q % 2 of channel q // 2. resp: (D, h * w) scratch, the
     # cell's MR8 responses pixel by pixel; best, label: (h * w,).
-    k_count, d_count = textons.shape
+    d_count = textons.shape[1]
     npx = h * w
     for g in range(2, d_count):
         for j in range(npx):
@@ -44,8 +49,15 @@ def _cell_textons(raw, c, row0, col0, h, w, n_oriented, n_orient, textons, half_
         for x in range(w):
             resp[0, base + x] = src[col0 + x, 0]
             resp[1, base + x] = src[col0 + x, 1]
+    _nearest_counts(resp, npx, textons, half_sq, best, label, out[c])
+
+
+@numba.njit(**OPTS)
+def _nearest_counts(resp, npx, textons, half_sq, best, label, counts):
+    # pragma: no cover - compiled
     # Nearest texton: argmin_k |t_k|^2 / 2 - r . t_k (|r|^2 is common to all
     # k); a strictly smaller distance replaces, so ties keep the lower k.
+    k_count, d_count = textons.shape
     for j in range(npx):
         best[j] = np.inf
     if d_count == 8:  # the default bank (three scales): the dot product unrolled
@@ -70,7 +82,7 @@ def _cell_textons(raw, c, row0, col0, h, w, n_oriented, n_orient, textons, half_
                 best[j] = dist if better else best[j]
                 label[j] = k if better else label[j]
     for j in range(npx):
-        out[c, label[j]] += 1.0
+        counts[label[j]] += 1.0
 
 
 @numba.njit(**OPTS)
@@ -131,18 +143,168 @@ def mr8_texton_histograms(packed: torch.Tensor, rows: slice, cols: slice, n_orie
         packed, rows, cols = packed.transpose(-1, -2), cols, rows
     raw = torch.view_as_real(packed.contiguous()).numpy()
     h, w = rows.stop - rows.start, cols.stop - cols.start
-    t = textons.detach().to("cpu", torch.float64 if raw.dtype == np.float64 else torch.float32).contiguous().numpy()
-    half_sq = (0.5 * (t * t).sum(1)).astype(t.dtype)
     if n_oriented % 2:
         raise ValueError(f"mr8_texton_histograms: expected an even number of oriented filters, got {n_oriented}")
-    if out is None:
-        out = torch.zeros((raw.shape[0], t.shape[0]), dtype=torch.float64 if raw.dtype == np.float64 else torch.float32)
-    if out.shape != (raw.shape[0], t.shape[0]) or not out.is_contiguous() or out.numpy().dtype != raw.dtype:
-        raise ValueError(f"mr8_texton_histograms: out must be a contiguous {(raw.shape[0], t.shape[0])} tensor "
-                         f"of {raw.dtype}, got {tuple(out.shape)} {out.dtype}")
-    counts = out.numpy()
-    counts[:] = 0.0
+    t, half_sq, out, counts = _prepare("mr8_texton_histograms", raw, textons, out)
     run(_textons_serial, _textons_parallel, raw.shape[0], raw, rows.start, cols.start, h, w, n_oriented, n_orient,
          t, half_sq, counts)
     counts /= raw.dtype.type(h * w)
+    return out
+
+
+def _prepare(name, raw, textons, out):
+    """The textons in ``raw``'s precision, half their squared norms, and the
+    zeroed ``(B, k)`` result (``out`` checked, or a new one) with its numpy view."""
+    t = textons.detach().to("cpu", torch.float64 if raw.dtype == np.float64 else torch.float32).contiguous().numpy()
+    half_sq = (0.5 * (t * t).sum(1)).astype(t.dtype)
+    if out is None:
+        out = torch.zeros((raw.shape[0], t.shape[0]), dtype=torch.float64 if raw.dtype == np.float64 else torch.float32)
+    if out.shape != (raw.shape[0], t.shape[0]) or not out.is_contiguous() or out.numpy().dtype != raw.dtype:
+        raise ValueError(f"{name}: out must be a contiguous {(raw.shape[0], t.shape[0])} tensor "
+                         f"of {raw.dtype}, got {tuple(out.shape)} {out.dtype}")
+    counts = out.numpy()
+    counts[:] = 0.0
+    return t, half_sq, out, counts
+
+
+# --------------------------------------------------------------------------
+# Over the mirror period (asas_torch.descriptors.mirror_fft)
+# --------------------------------------------------------------------------
+
+
+@numba.njit(**OPTS)
+def _cell_mirror(rows, c, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_sq, resp, views, best, label, out):
+    # pragma: no cover - compiled
+    # rows: (B, C, P, 2 Q) float view of the transforms over the mirror
+    # period, each row (re, im) interleaved; transform t is part t % 2 of
+    # channel t // 2. Filter f (sorted by transform) is wa[f] * view va[f] +
+    # wb[f] * view vb[f] of transform tr[f], views (i, j), (-i, j), (i, -j),
+    # (-i, -j) modulo (P, Q); it goes to MR8 response grp[f], signed or as
+    # the maximum of |.|. views: (2, 4, w) scratch, the four views of one
+    # row of a channel, split into real and imaginary parts: copied from the
+    # flat interleaved row into 1-D rows, which vectorises (measured 3x
+    # faster than through strided (B, C, P, Q, 2) views); two views per
+    # filter measured 1.15x faster than four weights.
+    # resp, best, label as in _cell_textons.
+    p, q2 = rows.shape[2], rows.shape[3]
+    n_filters = tr.shape[0]
+    for g in range(resp.shape[0]):
+        resp[g, :] = 0.0
+    first = 0
+    while first < n_filters:
+        ch = tr[first] // 2
+        last = first
+        while last < n_filters and tr[last] // 2 == ch:
+            last += 1
+        for y in range(h):
+            top = rows[c, ch, y]
+            bottom = rows[c, ch, (p - y) % p]
+            r0, i0, r1, i1 = views[0, 0], views[1, 0], views[0, 1], views[1, 1]
+            r2, i2, r3, i3 = views[0, 2], views[1, 2], views[0, 3], views[1, 3]
+            for x in range(w):
+                r0[x] = top[2 * x]
+                i0[x] = top[2 * x + 1]
+            for x in range(w):
+                r1[x] = bottom[2 * x]
+                i1[x] = bottom[2 * x + 1]
+            r2[0], i2[0], r3[0], i3[0] = top[0], top[1], bottom[0], bottom[1]
+            for x in range(1, w):
+                r2[x] = top[q2 - 2 * x]
+                i2[x] = top[q2 - 2 * x + 1]
+            for x in range(1, w):
+                r3[x] = bottom[q2 - 2 * x]
+                i3[x] = bottom[q2 - 2 * x + 1]
+            base = y * w
+            for f in range(first, last):
+                dst = resp[grp[f], base:base + w]
+                a, b = views[tr[f] % 2, va[f]], views[tr[f] % 2, vb[f]]
+                ka, kb = wa[f], wb[f]
+                if signed[f]:
+                    for x in range(w):
+                        dst[x] = ka * a[x] + kb * b[x]
+                else:
+                    for x in range(w):
+                        v = abs(ka * a[x] + kb * b[x])
+                        dst[x] = max(v, dst[x])
+        first = last
+    _nearest_counts(resp, h * w, textons, half_sq, best, label, out[c])
+
+
+@numba.njit(**OPTS)
+def _mirror_serial(rows, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_sq, out):
+    # pragma: no cover - compiled
+    resp = np.empty((textons.shape[1], h * w), rows.dtype)
+    views = np.empty((2, 4, w), rows.dtype)
+    best = np.empty(h * w, rows.dtype)
+    label = np.zeros(h * w, np.int32)
+    for c in range(out.shape[0]):
+        _cell_mirror(rows, c, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_sq, resp, views, best, label, out)
+
+
+@numba.njit(parallel=True, **OPTS)
+def _mirror_parallel(rows, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_sq, out):
+    # pragma: no cover - compiled
+    for c in numba.prange(out.shape[0]):
+        resp = np.empty((textons.shape[1], h * w), rows.dtype)
+        views = np.empty((2, 4, w), rows.dtype)
+        best = np.empty(h * w, rows.dtype)
+        label = np.zeros(h * w, np.int32)
+        _cell_mirror(rows, c, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_sq, resp, views, best, label, out)
+
+
+def _two_views(weights: np.ndarray, dtype):
+    """``(K, 4)`` view weights -> the two views and weights each filter reads."""
+    va, vb = np.zeros(len(weights), np.int64), np.zeros(len(weights), np.int64)
+    wa, wb = np.zeros(len(weights), dtype), np.zeros(len(weights), dtype)
+    for f, row in enumerate(weights):
+        used = np.flatnonzero(row)
+        if not 1 <= len(used) <= 2:
+            raise ValueError(f"mr8_mirror_histograms: filter {f} reads {len(used)} views, expected 1 or 2")
+        va[f], wa[f] = used[0], row[used[0]]
+        vb[f], wb[f] = used[-1], (row[used[-1]] if len(used) == 2 else 0.0)
+    return va, vb, wa, wb
+
+
+def _run_per_cell(serial, parallel, n_cells: int, *args) -> None:
+    # Parallel from one cell per thread, not from the shared
+    # PARALLEL_MIN_CELLS: a sub-batch here holds 5-11 cells (the FFT buffers
+    # are sized for the cache), and one 50x50 cell is ~70 us of work;
+    # measured 1.4x faster per cell end to end on 2 threads.
+    threads = min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)
+    if threads > 1 and n_cells >= threads:
+        numba.set_num_threads(threads)
+        parallel(*args)
+    else:
+        serial(*args)
+
+
+def mr8_mirror_histograms(packed: torch.Tensor, h: int, w: int, transform: np.ndarray, weights: np.ndarray,
+                          n_oriented: int, n_orient: int, textons: torch.Tensor,
+                          out: torch.Tensor | None = None) -> torch.Tensor:
+    """Texton histograms from the MR8 transforms over the mirror period.
+
+    Args:
+        packed: ``(B, C, P, Q)`` complex (read in place when contiguous), from
+            :func:`asas_torch.descriptors.mirror_fft.correlate_mirror_packed`.
+        h, w: the cells' size.
+        transform, weights: ``(K,)`` and ``(K, 4)``: how each of the ``K``
+            filters of the MR8 bank (order of
+            :func:`asas_torch.descriptors.filters.mr8_bank`) is read from the
+            transforms (:class:`asas_torch.descriptors.mirror_fft.MirrorBank`);
+            each filter may read one or two of the four views.
+        n_oriented, n_orient, textons, out: as for :func:`mr8_texton_histograms`.
+
+    Returns:
+        ``(B, k)`` histograms, as :func:`mr8_texton_histograms` gives them.
+    """
+    b, c, p, q = packed.shape
+    rows = torch.view_as_real(packed.detach().resolve_conj().contiguous()).reshape(b, c, p, 2 * q).numpy()
+    f = np.arange(len(transform))
+    order = np.argsort(transform, kind="stable")  # filters grouped by transform
+    group = np.where(f < n_oriented, 2 + f // n_orient, f - n_oriented)
+    t, half_sq, out, counts = _prepare("mr8_mirror_histograms", rows, textons, out)
+    _run_per_cell(_mirror_serial, _mirror_parallel, b, rows, h, w, np.ascontiguousarray(transform[order]),
+                  np.ascontiguousarray(group[order]), np.ascontiguousarray(f[order] >= n_oriented),
+                  *_two_views(weights[order], rows.dtype), t, half_sq, counts)
+    counts /= rows.dtype.type(h * w)
     return out
