@@ -85,7 +85,7 @@ def run_worker(args) -> dict:
 
     torch.set_num_threads(_threads(args))
     rss_start = _peak_rss_mb()
-    d = build_descriptor({"name": args.worker, "chunk_size": args.chunk_size})
+    d = build_descriptor({**_overrides(args), "name": args.worker, "chunk_size": args.chunk_size})
     pool = synthetic_cells(min(args.chunk_size, args.cells), args.cell_size, seed=1)
     fit_s = None
     if args.worker == "textons":
@@ -133,7 +133,7 @@ def spawn_worker(name: str, args, cells: int) -> dict:
     cmd = [
         sys.executable, str(Path(__file__).resolve()), "--worker", name, "--cells", str(cells),
         "--chunk-size", str(args.chunk_size), "--cell-size", str(args.cell_size), "--threads", str(_threads(args)),
-    ]
+    ] + [a for kv in args.set for a in ("--set", kv)]
     res = subprocess.run(cmd, capture_output=True, text=True, cwd=str(ROOT))
     if res.returncode != 0:
         raise RuntimeError(f"worker {name} failed:\n{res.stderr[-2000:]}")
@@ -145,7 +145,22 @@ def spawn_worker(name: str, args, cells: int) -> dict:
 # --------------------------------------------------------------------------
 
 
-def peer_hog(cell: np.ndarray, scales=(1, 2, 4, 6)) -> np.ndarray:
+def _overrides(args) -> dict:
+    """The ``--set FIELD=VALUE`` descriptor fields (YAML values), for every descriptor."""
+    import yaml
+
+    out = {}
+    for kv in args.set:
+        field, sep, value = kv.partition("=")
+        if not sep or not field:
+            raise SystemExit(f"--set {kv!r}: expected FIELD=VALUE, e.g. scales=[1,2,4,6]")
+        out[field.strip()] = yaml.safe_load(value)
+    return out
+
+
+def peer_hog(cell: np.ndarray, scales=(1, 2, 4), mirror=True) -> np.ndarray:
+    """The HOG of one cell with scikit-image and NumPy; ``mirror``: each
+    scale's bins averaged with their reflection (bin j with bin -j)."""
     from skimage.transform import resize
 
     hists = []
@@ -157,14 +172,15 @@ def peer_hog(cell: np.ndarray, scales=(1, 2, 4, 6)) -> np.ndarray:
         ang = np.degrees(np.arctan2(gy, gx)) % 180.0
         ang[ang >= 168.75] -= 180.0
         h, _ = np.histogram(ang, bins=np.arange(-11.25, 180, 22.5), weights=mag)
-        hists.append(np.roll(h, -int(np.argmax(h))) / (m * m))
+        h = np.roll(h, -int(np.argmax(h))) / (m * m)
+        hists.append((h + h[-np.arange(8) % 8]) / 2 if mirror else h)
     return np.concatenate(hists)
 
 
-def _gabor_kernels():
+def _gabor_kernels(scales=(1.0, 2.0, 4.0)):
     from asas_torch.descriptors.filters import gabor_bank
 
-    return [k for stack in gabor_bank((1.0, 2.0, 4.0, 6.0), 8, "2sigma") for k in stack]
+    return [k for stack in gabor_bank(tuple(scales), 8, "2sigma") for k in stack]
 
 
 def peer_gist_ndimage(cell, kernels):
@@ -222,7 +238,10 @@ def time_peer(fn, cells, *extra, warm_up: bool = True) -> tuple[float, float]:
     return len(cells) / (time.perf_counter() - t0), len(cells) / (time.process_time() - c0)
 
 
-def run_peers(names, n_peer: dict, cell_size: int) -> dict:
+def run_peers(names, n_peer: dict, cell_size: int, overrides: dict) -> dict:
+    """Per-cell loops computing the same descriptors (their sigmas and HOG's
+    mirror symmetry as configured)."""
+    from asas_torch.descriptors import build_descriptor
     from asas_torch.descriptors.filters import mr8_bank
 
     cells = synthetic_cells(max(n_peer.values()) + 1, cell_size, seed=2)[:, 0].double().numpy()
@@ -234,11 +253,13 @@ def run_peers(names, n_peer: dict, cell_size: int) -> dict:
         return out
 
     if "hog" in names:
-        res["hog"] = entry("skimage resize + np.gradient + np.histogram", time_peer(peer_hog, cells[: n_peer["hog"]]))
+        d = build_descriptor({**overrides, "name": "hog"})
+        res["hog"] = entry("skimage resize + np.gradient + np.histogram",
+                           time_peer(peer_hog, cells[: n_peer["hog"]], d.scales, d.mirror))
     if "gist" in names:
-        ks = _gabor_kernels()
+        ks = _gabor_kernels(build_descriptor({**overrides, "name": "gist"}).scales)
         c = cells[: n_peer["gist"]]
-        res["gist"] = entry("scipy.ndimage.convolve x 64", time_peer(peer_gist_ndimage, c, ks, warm_up=False),
+        res["gist"] = entry(f"scipy.ndimage.convolve x {2 * len(ks)}", time_peer(peer_gist_ndimage, c, ks, warm_up=False),
                             time_peer(peer_gist_fft, c, ks))  # warm-up: scipy.fft's first call is slow
     if "textons" in names:
         bank = mr8_bank()
@@ -302,6 +323,9 @@ def main(argv=None) -> int:
     p.add_argument("--stream", type=int, default=0, metavar="N", help="also stream N cells per descriptor and report peak RSS")
     p.add_argument("--conv-sweep", action="store_true", help="time Gabor conv paths per scale (on by default in full mode)")
     p.add_argument("--json", metavar="PATH", help="also write the results as JSON")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="a descriptor config field for every descriptor (YAML value), e.g. --set scales=[1,2,4,6] "
+                        "--set hog_mirror=false for the thesis's settings; repeatable")
     p.add_argument("--worker", help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.worker:
@@ -329,14 +353,16 @@ def main(argv=None) -> int:
     }
 
     ours = {n: spawn_worker(n, args, per_desc_cells[n]) for n in names}
-    peers = run_peers(names, n_peer, args.cell_size)
+    overrides = _overrides(args)
+    env["descriptor_overrides"] = overrides
+    peers = run_peers(names, n_peer, args.cell_size, overrides)
 
     from asas_torch.descriptors import build_descriptor
     from asas_torch.descriptors.complexity import thesis_ops, implemented_ops, THESIS_OPS
 
     rows = []
     for n in names:
-        d = build_descriptor({"name": n})
+        d = build_descriptor({**overrides, "name": n})
         o, pr = ours[n], peers[n]
         rows.append({
             "descriptor": n, "cells": o["cells"], "chunk_size": o["chunk_size"],
@@ -355,7 +381,8 @@ def main(argv=None) -> int:
     result = {"env": env, "descriptors": rows}
     print(f"# Descriptor benchmark ({'quick' if quick else 'full'})\n")
     print(f"torch {env['torch']}, {threads} threads of {env['cpu_count']} cores, load average (1 min) {load[0]:.2f}, "
-          f"{args.cell_size}x{args.cell_size} cells, chunks of {args.chunk_size}\n")
+          f"{args.cell_size}x{args.cell_size} cells, chunks of {args.chunk_size}, descriptor config: "
+          + (", ".join(f"{k}={v}" for k, v in overrides.items()) or "the defaults") + "\n")
     print("| descriptor | cells | batched cells/s | peer loop cells/s | ratio | fftconvolve loop cells/s | ratio | peak RSS MB | ops/cell (3.4.2 method) | flops/cell (as run, est.) |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|")
     for r in rows:
@@ -396,7 +423,7 @@ def main(argv=None) -> int:
     ceil = measure_ceilings_apart(quick)
     env.update(peak_gflops=ceil["peak"] / 1e9, bandwidth_gbs=ceil["bandwidth"] / 1e9)
     for r in rows:
-        cost = descriptor_cost(build_descriptor({"name": r["descriptor"]}), args.cell_size)
+        cost = descriptor_cost(build_descriptor({**overrides, "name": r["descriptor"]}), args.cell_size)
         roof = roof_fraction(cost["flops"], cost["bytes"], r["cells_per_s"], ceil["peak"], ceil["bandwidth"])
         r.update(bytes_per_cell=cost["bytes"], gflops=roof["gflops"], roof_fraction=roof["fraction"],
                  roof_bound=roof["bound"])

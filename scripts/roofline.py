@@ -110,9 +110,12 @@ def stage_costs(rates: dict) -> list[dict]:
                  "bytes": 2 * cell_bytes, "cells_per_s": r["per_s"] * r["cells_per_item"],
                  "bytes_note": "each cell read once and written once"})
     for name, what in (
-        ("hog", "HOG: 4 scales (column GEMM; banded row pass, gradients, binning in the fused kernel)"),
-        ("gist", "GIST: 32 Gabor filters (separable GEMMs), mean magnitudes (fused kernel)"),
-        ("textons", "MR8 by FFT, maxima over orientations, nearest texton, histogram (fused kernel)"),
+        ("hog", f"HOG: {len(rates['hog']['module'].scales)} scales (column GEMM; banded row pass, gradients, "
+                "binning, mirror symmetry in the fused kernel)"),
+        ("gist", f"GIST: {rates['gist']['module'].out_dim} Gabor filters (separable GEMMs), mean magnitudes "
+                 "(fused kernel)"),
+        ("textons", "MR8 by FFT over the mirror period, maxima over orientations, nearest texton, histogram "
+                    "(fused kernel)"),
     ):
         cost = descriptor_cost(rates[name]["module"])
         rows.append({"stage": name, "what": what, "flops": cost["flops"], "bytes": cost["bytes"],
@@ -230,9 +233,13 @@ def report(rows, peak, bw, e2e, env) -> str:
         "- **GIST**: the separable Gabor path is GEMM-shaped (column pass first, as one product over the cells side by "
         "side, into reused cache-sized buffers; products that are exactly zero skipped) and gets the largest share "
         "of the peak; the rest is the recombination into complex magnitudes and the per-filter means (fused kernel).",
-        "- **Textons**: the FLOPs are FFTs (counted as 5 n log2 n), which run at a small fraction of a GEMM's rate; "
-        "the inverse FFTs are about 800 of 1,100 us per cell on one core. Computing the 14 separable filters of the "
-        "bank as matrix products (7 of the 19 packed FFT channels) is the next way up.",
+        "- **Textons**: the FLOPs are FFTs (counted as 5 n log2 n), which run at a small fraction of a GEMM's rate. "
+        "The fused CPU path filters over the cell's mirror period: 7 complex 98x98 inverse transforms per cell, "
+        "each read at four mirrored positions, instead of 19 of 100x100 (7.1 instead of 12.6 MFLOP). The inverse "
+        "FFTs (about 90 us per cell on 2 threads) and the kernel that combines the views, takes the maxima and "
+        "finds the nearest texton (70-90 us) now take about equal time; the kernel's de-interleaving of the "
+        "complex rows is about half of it and the next way up. The separable filters as matrix products were "
+        "measured slower than the FFT channels they would replace.",
         "- **k-NN**: per block of 64 queries and library tile of at most 5,120 rows, one 32-deep GEMM (skinny, so "
         "below peak), then a compiled merge into each query's running k smallest while the tile's distances are "
         "still in cache: memory traffic is the library once per block, and the merge's comparisons are the rest "

@@ -299,6 +299,26 @@ class TestHOGInvariance:
                 v = v.flip(3) if flip else v
                 assert rel_err(HOG()(v.contiguous()).numpy(), base.numpy()) < 1e-4
 
+    @pytest.mark.usefixtures("backend")  # the fused kernel and the torch ops
+    @pytest.mark.parametrize("kw", [dict(), dict(scales=(2, 4)), dict(scales=(1, 2, 4, 6), mirror=False, ri="none"),
+                                    dict(normalize="l2", ri="global"), dict(magnitude="sum", normalize="l1")])
+    def test_any_nonfinite_pixel_is_refused_naming_its_cell(self, kw):
+        # HOG skips the input scan (nonfinite_propagates): a NaN or inf
+        # anywhere, even in an otherwise constant cell or at a corner, must
+        # still make the output non-finite and so raise, naming the cell.
+        rng = np.random.default_rng(4)
+        m = HOG(**kw)
+        for trial in range(24):
+            x = torch.rand(6, 1, 50, 50)
+            x[3] = 0.25 if trial % 3 == 0 else x[3]  # a constant cell
+            bad = int(rng.integers(0, 6))
+            i, j = (rng.integers(0, 50, 2) if trial % 4 else rng.choice([0, 49], 2)).tolist()
+            x[bad, 0, i, j] = (float("nan"), float("inf"), -float("inf"))[trial % 3]
+            with pytest.raises(DescriptorInputError, match=rf"NaN or inf.*\[{bad}\]"):
+                m(x)
+        x = torch.rand(4, 1, 50, 50)
+        assert torch.isfinite(m(x)).all()  # and finite cells pass
+
     def test_mirror_symmetric_hand_made(self):
         h = torch.tensor([[[4.0, 2, 0, 0], [1, 0, 3, 5]]])
         # bin j with bin -j mod 4: 0 and 2 are their own reflections, 1 <-> 3

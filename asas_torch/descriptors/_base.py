@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from ._checks import check_cells
+from ._checks import check_cells, check_finite
 
 __all__ = ["Descriptor", "tile_cells"]
 
@@ -34,6 +34,14 @@ class Descriptor(nn.Module):
     """
 
     name = "descriptor"
+    #: True where any NaN or inf in a cell makes that cell's descriptor
+    #: non-finite (HOG: every pixel enters its gradient sums and, through the
+    #: resize GEMMs, every resized pixel of its row; tested): then forward
+    #: skips the pass over the input that looks for them and scans it only
+    #: when the output is not finite, with the same error (HOG: 0.5 of 5 us
+    #: per cell, a tenth of its time). Textons may not: a NaN distance never
+    #: wins the nearest-texton search, so its histogram stays finite.
+    nonfinite_propagates = False
 
     @property
     def min_size(self) -> int:  # the largest filter support
@@ -48,10 +56,14 @@ class Descriptor(nn.Module):
         return self
 
     def forward(self, cells: torch.Tensor) -> torch.Tensor:
-        cells = check_cells(cells, self.min_size, type(self).__name__)
+        what = type(self).__name__
+        cells = check_cells(cells, self.min_size, what, finite=not self.nonfinite_propagates)
         if cells.shape[0] == 0:
             return cells.new_zeros((0, self.out_dim))
-        return self._describe(cells)
+        out = self._describe(cells)
+        if self.nonfinite_propagates and not bool(torch.isfinite(out).all()):
+            check_finite(cells, what)  # raises naming the bad cells (finite cells that overflow pass)
+        return out
 
     def describe_image(self, images: torch.Tensor, cell_size: int) -> torch.Tensor:
         """Descriptors of every full cell of whole images.

@@ -31,13 +31,16 @@ def check_scales(scales, name: str = "scales") -> tuple[float, ...]:
     return out
 
 
-def check_cells(cells, min_size: int = 1, what: str = "descriptor") -> torch.Tensor:
+def check_cells(cells, min_size: int = 1, what: str = "descriptor", finite: bool = True) -> torch.Tensor:
     """Check a batch of cells and return it as a float tensor.
 
     Args:
         cells: tensor ``(B, 1, h, w)`` of floats (float32 in [0, 1] by convention).
         min_size: smallest allowed ``h`` and ``w`` (the largest filter support).
         what: name used in the error message.
+        finite: also check that every value is finite (a pass over the
+            cells; a descriptor whose output is non-finite whenever an input
+            is skips it and calls :func:`check_finite` on a non-finite output).
 
     Returns:
         ``cells`` unchanged (float32 or float64).
@@ -61,11 +64,20 @@ def check_cells(cells, min_size: int = 1, what: str = "descriptor") -> torch.Ten
         )
     # One cheap reduction first; the per-cell scan runs only if the sum is not
     # finite (NaN/inf, or finite values so large that the sum overflows).
-    if cells.numel() and not bool(torch.isfinite(cells.sum())):
-        bad = (~torch.isfinite(cells)).flatten(1).any(1).nonzero().flatten()[:5].tolist()
-        if bad:
-            raise DescriptorInputError(f"{what}: cells hold NaN or inf values (first bad cells: {bad})")
+    if finite and cells.numel() and not bool(torch.isfinite(cells.sum())):
+        check_finite(cells, what)
     return cells
+
+
+def check_finite(cells: torch.Tensor, what: str = "descriptor") -> None:
+    """Raise naming the first cells that hold NaN or inf, if any.
+
+    Raises:
+        DescriptorInputError: ``"<what>: cells hold NaN or inf values (first bad cells: [...])"``.
+    """
+    bad = (~torch.isfinite(cells)).flatten(1).any(1).nonzero().flatten()[:5].tolist()
+    if bad:
+        raise DescriptorInputError(f"{what}: cells hold NaN or inf values (first bad cells: {bad})")
 
 
 class NotFittedError(ValueError, AttributeError):

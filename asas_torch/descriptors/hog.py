@@ -289,6 +289,7 @@ class HOG(Descriptor):
     """
 
     name = "hog"
+    nonfinite_propagates = True  # see Descriptor; tests/test_descriptors_hog.py checks it
 
     def __init__(
         self,
