@@ -26,6 +26,14 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 
+def _gist_sides(descs) -> str:
+    """The GIST kernel sides of the configured sigmas, e.g. ``7/13/25``."""
+    from asas_torch.descriptors.filters import gabor_bank
+
+    g = descs.get("gist")
+    return "/".join(str(k.shape[-1]) for k in gabor_bank(g.scales, 8, g.wavelength, g.window)) if g else "-"
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--cell-size", type=int, default=50)
@@ -74,7 +82,7 @@ def main(argv=None) -> int:
               f"{r['thesis_method_ops'] / hog_ops:,.0f}x | {r['implemented_flops']:,} | {cps} |")
     print(f"\ncells/s {source}. The thesis's printed GIST and Textons totals count one filter per scale group "
           "(not every orientation) on a 100x100 image whose scale-1 HOG level is 50x50; the middle column counts "
-          "every filter at the kernel sizes used here (GIST 7/13/25/37 px, MR8 49 px).")
+          "every filter at the kernel sizes used here (GIST " + _gist_sides(descs) + " px, MR8 49 px).")
     return 0
 
 

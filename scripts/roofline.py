@@ -228,7 +228,9 @@ def report(rows, peak, bw, e2e, env) -> str:
         "- **HOG**: the column pass of the resize is one GEMM over the stacked column matrices (a 50-row product, "
         "far below the 2048x2048 peak: packing and edge handling dominate); the row pass runs inside the fused "
         "kernel, per cell and banded (each row's few non-zero weights) while the cell is in cache, followed by the "
-        "gradients, the folded binning, constant-cell zeroing and rotation invariance. The kernel's passes are "
+        "gradients, the folded binning, constant-cell zeroing, rotation invariance and mirror symmetry (the input's "
+        "NaN check rides on the output: a non-finite pixel always makes its cell's descriptor non-finite). The "
+        "kernel's passes are "
         "scalar-heavy compares and sums over a cache-resident cell, so the stage sits below both roofs.",
         "- **GIST**: the separable Gabor path is GEMM-shaped (column pass first, as one product over the cells side by "
         "side, into reused cache-sized buffers; products that are exactly zero skipped) and gets the largest share "

@@ -23,7 +23,7 @@ __all__ = ["GIST", "gist", "GIST_SCALES", "WAVELENGTHS", "CONV_MODES"]
 #: The default sigmas: 1, 2, 4, shared with HOG (DescriptorConfig.scales).
 #: The thesis's 1, 2, 4, 6 (tables 2, 8) scored the same within 0.4 points on
 #: the sol-range, sol and scene protocols (k-NN, k-NN+IT, SVM; issue 12) at
-#: about twice the cost (sigma 6 has the largest Gabor kernels).
+#: 1.25x the cost (the separable path costs about the same per scale).
 GIST_SCALES = (1.0, 2.0, 4.0)
 
 WAVELENGTHS = ("4", "8", "16", "2sigma", "4sigma")
