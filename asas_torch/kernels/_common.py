@@ -24,9 +24,11 @@ OPTS = dict(cache=True, nogil=True, boundscheck=False, error_model="numpy",
 PARALLEL_MIN_CELLS = 32
 
 
-def run(serial, parallel, n_cells: int, *args) -> None:
+def run(serial, parallel, n_cells: int, *args, min_cells: int = PARALLEL_MIN_CELLS) -> None:
+    """``parallel(*args)`` on the torch thread count from ``min_cells`` cells
+    on (0: from one cell per thread), else ``serial(*args)``."""
     threads = min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)
-    if threads > 1 and n_cells >= PARALLEL_MIN_CELLS:
+    if threads > 1 and n_cells >= (min_cells or threads):
         numba.set_num_threads(threads)
         parallel(*args)
     else:

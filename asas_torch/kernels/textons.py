@@ -265,19 +265,6 @@ def _two_views(weights: np.ndarray, dtype):
     return va, vb, wa, wb
 
 
-def _run_per_cell(serial, parallel, n_cells: int, *args) -> None:
-    # Parallel from one cell per thread, not from the shared
-    # PARALLEL_MIN_CELLS: a sub-batch here holds 5-11 cells (the FFT buffers
-    # are sized for the cache), and one 50x50 cell is ~70 us of work;
-    # measured 1.4x faster per cell end to end on 2 threads.
-    threads = min(torch.get_num_threads(), numba.config.NUMBA_NUM_THREADS)
-    if threads > 1 and n_cells >= threads:
-        numba.set_num_threads(threads)
-        parallel(*args)
-    else:
-        serial(*args)
-
-
 def mr8_mirror_histograms(packed: torch.Tensor, h: int, w: int, transform: np.ndarray, weights: np.ndarray,
                           n_oriented: int, n_orient: int, textons: torch.Tensor,
                           out: torch.Tensor | None = None) -> torch.Tensor:
@@ -303,8 +290,12 @@ def mr8_mirror_histograms(packed: torch.Tensor, h: int, w: int, transform: np.nd
     order = np.argsort(transform, kind="stable")  # filters grouped by transform
     group = np.where(f < n_oriented, 2 + f // n_orient, f - n_oriented)
     t, half_sq, out, counts = _prepare("mr8_mirror_histograms", rows, textons, out)
-    _run_per_cell(_mirror_serial, _mirror_parallel, b, rows, h, w, np.ascontiguousarray(transform[order]),
-                  np.ascontiguousarray(group[order]), np.ascontiguousarray(f[order] >= n_oriented),
-                  *_two_views(weights[order], rows.dtype), t, half_sq, counts)
+    # Parallel from one cell per thread, not from the shared PARALLEL_MIN_CELLS:
+    # a sub-batch here holds 5-11 cells (the FFT buffers are sized for the
+    # cache), and one 50x50 cell is ~70 us of work; measured 1.4x faster per
+    # cell end to end on 2 threads.
+    run(_mirror_serial, _mirror_parallel, b, rows, h, w, np.ascontiguousarray(transform[order]),
+        np.ascontiguousarray(group[order]), np.ascontiguousarray(f[order] >= n_oriented),
+        *_two_views(weights[order], rows.dtype), t, half_sq, counts, min_cells=0)
     counts /= rows.dtype.type(h * w)
     return out
