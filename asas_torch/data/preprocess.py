@@ -127,7 +127,7 @@ def normalize_intensity(image, reference_mean: float):
 
     Example:
         >>> import numpy as np
-        >>> normalize_intensity(np.array([[0.1, 0.3]]), 0.4)
+        >>> normalize_intensity(np.array([[0.1, 0.3]]), 0.4).round(4)
         array([[0.2, 0.6]], dtype=float32)
     """
     if not math.isfinite(float(reference_mean)) or reference_mean < 0:

@@ -1,12 +1,12 @@
 """Texture descriptors as batched, fixed filter banks: HOG, GIST, MR8 Textons.
 
-Every descriptor maps ``(B, 1, h, w)`` float32 cells in [0, 1] to ``(B, 32)``
-(in general ``(B, out_dim)``) and exists as a function and an ``nn.Module``:
+Every descriptor maps ``(B, 1, h, w)`` float32 cells in [0, 1] to
+``(B, out_dim)`` (24 for HOG and GIST at the default sigmas, 32 for Textons) and exists as a function and an ``nn.Module``:
 
 >>> import torch
 >>> from asas_torch.descriptors import HOG, GIST, Textons, build_descriptor
 >>> HOG(ri="local")(torch.rand(2, 1, 50, 50)).shape
-torch.Size([2, 32])
+torch.Size([2, 24])
 
 Build them from a config with :func:`build_descriptor`; stream large sets of
 cells with :func:`describe`. See ``docs/descriptors.md``.

@@ -17,7 +17,7 @@ Example:
     >>> import torch
     >>> d = Fused(["hog", "gist"]).fit(torch.rand(8, 1, 50, 50))
     >>> d(torch.rand(3, 1, 50, 50)).shape
-    torch.Size([3, 64])
+    torch.Size([3, 48])
 """
 
 from __future__ import annotations

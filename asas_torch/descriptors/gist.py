@@ -299,7 +299,7 @@ def gist(
 
     Example:
         >>> gist(torch.rand(2, 1, 50, 50)).shape
-        torch.Size([2, 32])
+        torch.Size([2, 24])
 
     References:
         Thesis 3.2.1; skimage.filters.gabor_kernel for the kernel definition.
@@ -318,7 +318,7 @@ def gist(
 
 
 class GIST(Descriptor):
-    """GIST as a module: ``(B, 1, h, w) -> (B, 32)``.
+    """GIST as a module: ``(B, 1, h, w) -> (B, 8 * len(scales))``.
 
     The Gabor kernels are built once in float64 (:attr:`kernels`); the
     tensors each path computes with are derived from them per (device, dtype,
@@ -327,7 +327,7 @@ class GIST(Descriptor):
 
     Example:
         >>> GIST(wavelength="2sigma", ri="local")(torch.rand(2, 1, 50, 50)).shape
-        torch.Size([2, 32])
+        torch.Size([2, 24])
     """
 
     name = "gist"

@@ -66,7 +66,7 @@ def build_descriptor(config=None) -> Descriptor:
 
     Example:
         >>> build_descriptor({"name": "gist", "ri": "global"}).out_dim
-        32
+        24
     """
     cfg = _as_config(config)
     if cfg.name not in DESCRIPTORS:
@@ -98,7 +98,7 @@ def describe(
 
     Example:
         >>> describe(build_descriptor({"name": "hog"}), torch.rand(10, 1, 50, 50), chunk_size=4).shape
-        torch.Size([10, 32])
+        torch.Size([10, 24])
     """
     from tqdm.auto import tqdm
 
