@@ -1,4 +1,4 @@
-"""Benchmark of the k-NN (k = 25, 32-d descriptors), each way against its
+"""Benchmark of the k-NN (k = 25, 32-d descriptors by default, ``--dim``), each way against its
 peers measured in the same run, at libraries of 10,000 and 100,000 cells.
 
 Per library size:
@@ -49,7 +49,10 @@ sys.path.insert(0, str(ROOT))
 
 from ceiling import knn_cost, measure_ceilings_apart, roof_fraction  # noqa: E402
 
-K, DIM, N_CLASSES = 25, 32, 3
+K, N_CLASSES = 25, 3
+#: Descriptor length by default: 32, the length the issue-15 targets were set
+#: at (HOG before issue 12); today's HOG is 24 (`--dim 24`).
+DIM = 32
 TARGET_VS_FAISS = 2.5
 ADD_BATCH = 60  # cells of one 500x500 image below the far field
 
@@ -64,16 +67,16 @@ def _timed(fn):
     return time.perf_counter() - w, time.process_time() - c, out
 
 
-def bench_search(n_lib: int, n_queries: int, repeats: int, ceil: dict, seed: int = 0) -> dict:
+def bench_search(n_lib: int, n_queries: int, repeats: int, ceil: dict, seed: int = 0, dim: int = DIM) -> dict:
     import torch
     from sklearn.neighbors import KNeighborsClassifier
 
     from asas_torch.classify.knn import KNNClassifier, vote
 
     rng = np.random.default_rng(seed)
-    lib = rng.standard_normal((n_lib, DIM), dtype=np.float32)
+    lib = rng.standard_normal((n_lib, dim), dtype=np.float32)
     y = rng.integers(0, N_CLASSES, n_lib)
-    q = rng.standard_normal((n_queries, DIM), dtype=np.float32)
+    q = rng.standard_normal((n_queries, dim), dtype=np.float32)
     q_t = torch.from_numpy(q)
     y_t = torch.from_numpy(y)
 
@@ -86,7 +89,7 @@ def bench_search(n_lib: int, n_queries: int, repeats: int, ceil: dict, seed: int
     except ImportError:
         faiss = None
     if faiss is not None:
-        index = faiss.IndexFlatL2(DIM)
+        index = faiss.IndexFlatL2(dim)
         index.add(lib)
         index.search(q[:256], K)
 
@@ -102,8 +105,8 @@ def bench_search(n_lib: int, n_queries: int, repeats: int, ceil: dict, seed: int
         for name, fn in peers.items():
             w, c, preds[name] = _timed(fn)
             wall[name], cpu[name] = min(wall[name], w), min(cpu[name], c)
-    cost = knn_cost(n_lib, DIM)
-    res: dict = {"n_library": n_lib, "n_queries": n_queries, "k": K, "dim": DIM, "repeats": repeats,
+    cost = knn_cost(n_lib, dim)
+    res: dict = {"n_library": n_lib, "n_queries": n_queries, "k": K, "dim": dim, "repeats": repeats,
                  "flop_per_query": cost["flops"], "bytes_per_query": cost["bytes"], "peers": {}}
     for name in peers:
         qps = n_queries / wall[name]
@@ -129,7 +132,7 @@ def bench_search(n_lib: int, n_queries: int, repeats: int, ceil: dict, seed: int
     return res
 
 
-def bench_fifo(n_lib: int, n_adds: int, seed: int = 1) -> dict:
+def bench_fifo(n_lib: int, n_adds: int, seed: int = 1, dim: int = DIM) -> dict:
     """``TerrainLibrary.add`` of ADD_BATCH cells at a time into a full FIFO
     library (capacity n_lib / 3 per class), checked against a reference FIFO."""
     import torch
@@ -139,7 +142,7 @@ def bench_fifo(n_lib: int, n_adds: int, seed: int = 1) -> dict:
     rng = np.random.default_rng(seed)
     cap = n_lib // N_CLASSES
     y0 = np.repeat(np.arange(N_CLASSES), cap)
-    lib = TerrainLibrary(torch.from_numpy(rng.standard_normal((len(y0), DIM), dtype=np.float32)),
+    lib = TerrainLibrary(torch.from_numpy(rng.standard_normal((len(y0), dim), dtype=np.float32)),
                          torch.from_numpy(y0), torch.from_numpy(rng.random(len(y0), dtype=np.float32)),
                          ["sand", "bedrock", "gravel"], capacity=cap)
     # Reference: per class, a deque of (id) with the oldest left; ids are the
@@ -147,7 +150,7 @@ def bench_fifo(n_lib: int, n_adds: int, seed: int = 1) -> dict:
     ref = {c: deque(lib.descriptors[lib.labels == c][:, 0].tolist(), maxlen=cap) for c in range(N_CLASSES)}
     batches = []
     for _ in range(n_adds):
-        d = rng.standard_normal((ADD_BATCH, DIM), dtype=np.float32)
+        d = rng.standard_normal((ADD_BATCH, dim), dtype=np.float32)
         batches.append((torch.from_numpy(d), torch.from_numpy(rng.integers(0, N_CLASSES, ADD_BATCH)),
                         torch.from_numpy(rng.random(ADD_BATCH, dtype=np.float32))))
     lib.add(*batches[0])
@@ -169,7 +172,7 @@ def markdown(results: dict) -> str:
     lines = [f"# k-NN benchmark ({'quick' if results['quick'] else 'full'})", "",
              f"torch {m['torch']}, {m['torch_threads']} threads of {m['cores']} cores, FAISS "
              f"{m.get('faiss') or 'absent'} ({m.get('faiss_threads', '-')} threads), load average (1 min) "
-             f"{m['load_1min']:.2f}; k = {K}, {DIM}-d, {N_CLASSES} classes; the roof in this run: GEMM "
+             f"{m['load_1min']:.2f}; k = {K}, {results['dim']}-d, {N_CLASSES} classes; the roof in this run: GEMM "
              f"{results['ceiling']['peak'] / 1e9:.0f} GFLOP/s, bandwidth {results['ceiling']['bandwidth'] / 1e9:.1f} GB/s "
              "(cost model: scripts/ceiling.py)", "",
              "| library | queries | way | queries/s | queries/CPU-s | GFLOP/s | fraction of roof | "
@@ -215,6 +218,7 @@ def main(argv=None) -> int:
                                                 "size above it; default 200,000, quick 20,000)")
     ap.add_argument("--repeats", type=int, default=3, help="interleaved repeats, best of each (default 3)")
     ap.add_argument("--adds", type=int, help="FIFO adds of 60 cells (default 400, quick 60)")
+    ap.add_argument("--dim", type=int, default=DIM, help=f"descriptor length (default {DIM}; today's HOG: 24)")
     ap.add_argument("--json", metavar="PATH", help="also write the results as JSON")
     ap.add_argument("--md", metavar="PATH", help="also write the tables as markdown")
     args = ap.parse_args(argv)
@@ -234,12 +238,15 @@ def main(argv=None) -> int:
         machine["faiss"], machine["faiss_threads"] = faiss.__version__, faiss.omp_get_max_threads()
     except ImportError:
         pass
-    results: dict = {"quick": args.quick, "machine": machine, "ceiling": ceil, "search": [], "fifo": []}
+    if args.dim < 1:
+        ap.error(f"--dim: expected a positive descriptor length, got {args.dim}")
+    results: dict = {"quick": args.quick, "machine": machine, "ceiling": ceil, "dim": args.dim, "search": [],
+                     "fifo": []}
     for n_lib in sizes:
         n_q = max(1000, base_q * 10_000 // max(n_lib, 10_000))
-        r = bench_search(n_lib, n_q, args.repeats, ceil)
+        r = bench_search(n_lib, n_q, args.repeats, ceil, dim=args.dim)
         results["search"].append(r)
-        print(f"k-NN k={K}, {DIM}-d, {n_q:,} queries x {n_lib:,} library (best of {args.repeats}):")
+        print(f"k-NN k={K}, {args.dim}-d, {n_q:,} queries x {n_lib:,} library (best of {args.repeats}):")
         for name, p in r["peers"].items():
             extra = ""
             if name != "ours":
@@ -252,7 +259,7 @@ def main(argv=None) -> int:
                   f"{100 * r['same_neighbour_sets_faiss']:.3f} % (target ours/faiss >= {TARGET_VS_FAISS}x)")
         print(f"  same predictions as scikit-learn where its vote is not tied "
               f"{100 * r['agree_sklearn_untied_votes']:.3f} %; peak RSS {r['peak_rss_mb']:.0f} MB")
-        f = bench_fifo(n_lib, adds)
+        f = bench_fifo(n_lib, adds, dim=args.dim)
         results["fifo"].append(f)
         print(f"  FIFO add/evict, {ADD_BATCH} cells per add into {f['n_library']:,}: {f['cells_per_s']:,.0f} cells/s "
               f"({f['cells_per_cpu_s']:,.0f} per CPU-s); same as a reference FIFO: {f['same_as_reference_fifo']}")
