@@ -70,6 +70,14 @@ class PreprocessConfig:
     intensity_normalization: Literal["image", "none"] = "none"
 
 
+#: The default sigmas of HOG and GIST (``DescriptorConfig.scales``, and the
+#: default of :func:`asas_torch.descriptors.hog` / ``gist``): chosen on the
+#: sol-range split (issue 12). The thesis's 1, 2, 4, 6 scores 1.7 points
+#: less with HOG there and on the later sols, and the same +-0.4 with GIST at
+#: 1.25x GIST's cost.
+DESCRIPTOR_SCALES = (1.0, 2.0, 4.0)
+
+
 @dataclass
 class DescriptorConfig:
     """Texture descriptor parameters (thesis 3.2); every tuned one is a field."""
@@ -77,10 +85,8 @@ class DescriptorConfig:
     #: "fused": the descriptors named in ``parts``, concatenated with
     #: per-block scaling (asas_torch/descriptors/fused.py).
     name: Literal["hog", "gist", "textons", "fused"] = "hog"
-    #: Sigmas of HOG and GIST: 1, 2, 4, chosen on the sol-range split
-    #: (issue 12; the thesis's 1, 2, 4, 6 scores 1.7 points less with HOG
-    #: there and on the later sols, and the same +-0.4 with GIST).
-    scales: list[float] = field(default_factory=lambda: [1.0, 2.0, 4.0])
+    #: Sigmas of HOG and GIST (:data:`DESCRIPTOR_SCALES`).
+    scales: list[float] = field(default_factory=lambda: list(DESCRIPTOR_SCALES))
     n_orientations: int = 8
     #: Rotational invariance for HOG and GIST: none / local / global.
     ri: Literal["none", "local", "global"] = "local"

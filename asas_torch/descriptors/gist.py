@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from asas_torch.config import DESCRIPTOR_SCALES
 from asas_torch.kernels import fused_cpu
 
 from ._base import Descriptor
@@ -18,13 +19,7 @@ from .batching import batch_size, memory_batches
 from .filters import FFTBank, correlate_direct, correlate_fft, correlation_matrix, fft_bank_for, gabor_bank
 from .rotation import RI_MODES, rotate_invariant
 
-__all__ = ["GIST", "gist", "GIST_SCALES", "WAVELENGTHS", "CONV_MODES"]
-
-#: The default sigmas: 1, 2, 4, shared with HOG (DescriptorConfig.scales).
-#: The thesis's 1, 2, 4, 6 (tables 2, 8) scored the same within 0.4 points on
-#: the sol-range, sol and scene protocols (k-NN, k-NN+IT, SVM; issue 12) at
-#: 1.25x the cost (the separable path costs about the same per scale).
-GIST_SCALES = (1.0, 2.0, 4.0)
+__all__ = ["GIST", "gist", "WAVELENGTHS", "CONV_MODES"]
 
 WAVELENGTHS = ("4", "8", "16", "2sigma", "4sigma")
 CONV_MODES = ("auto", "direct", "fft", "separable")
@@ -265,7 +260,7 @@ def _gabor_mean_magnitude(cells: torch.Tensor, scale: _GaborScale, conv: str) ->
 
 def gist(
     cells: torch.Tensor,
-    scales=GIST_SCALES,
+    scales=DESCRIPTOR_SCALES,
     n_orientations: int = 8,
     wavelength: str = "2sigma",
     ri: str = "local",
@@ -334,7 +329,7 @@ class GIST(Descriptor):
 
     def __init__(
         self,
-        scales=GIST_SCALES,
+        scales=DESCRIPTOR_SCALES,
         n_orientations: int = 8,
         wavelength: str = "2sigma",
         ri: str = "local",

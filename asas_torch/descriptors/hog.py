@@ -15,6 +15,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from asas_torch.config import DESCRIPTOR_SCALES
 from asas_torch.kernels import fused_cpu
 
 from ._base import Descriptor
@@ -22,16 +23,11 @@ from ._checks import check_cells, check_option, check_scales
 from .filters import resize_matrix
 from .rotation import RI_MODES, mirror_symmetric, rotate_invariant
 
-__all__ = ["HOG", "hog", "hog_scale_sizes", "HOG_SCALES", "NORMALIZE_MODES", "RESIZE_MODES", "MAGNITUDE_MODES"]
+__all__ = ["HOG", "hog", "hog_scale_sizes", "NORMALIZE_MODES", "RESIZE_MODES", "MAGNITUDE_MODES"]
 
 NORMALIZE_MODES = ("none", "l1", "l2")
 RESIZE_MODES = ("1/sigma", "0.5/sigma")
 MAGNITUDE_MODES = ("mean", "sum")
-
-#: The default sigmas: 1, 2, 4, chosen on the sol-range split (issue 12,
-#: docs/results/generalisation_ideas.md: +1.7 points there against the
-#: thesis's 1, 2, 4, 6, and 10 % cheaper); DescriptorConfig's default too.
-HOG_SCALES = (1.0, 2.0, 4.0)
 
 
 def _factor(sigma: float, resize: str) -> float:
@@ -203,7 +199,7 @@ def _orientation_hist_torch(img: torch.Tensor, n_orientations: int) -> torch.Ten
 
 def hog(
     cells: torch.Tensor,
-    scales=HOG_SCALES,
+    scales=DESCRIPTOR_SCALES,
     n_orientations: int = 8,
     ri: str = "local",
     normalize: str = "none",
@@ -226,7 +222,7 @@ def hog(
 
     Args:
         cells: ``(B, 1, h, w)`` float cells in [0, 1].
-        scales: sigmas (default :data:`HOG_SCALES`, 1, 2, 4; thesis: 1, 2, 4, 6).
+        scales: sigmas (default :data:`asas_torch.config.DESCRIPTOR_SCALES`, 1, 2, 4; thesis: 1, 2, 4, 6).
         n_orientations: bins per scale (8).
         ri: "none", "local" or "global" (see :mod:`.rotation`).
         normalize: "none", "l1" or "l2" over the whole descriptor (zero
@@ -293,7 +289,7 @@ class HOG(Descriptor):
 
     def __init__(
         self,
-        scales=HOG_SCALES,
+        scales=DESCRIPTOR_SCALES,
         n_orientations: int = 8,
         ri: str = "local",
         normalize: str = "none",

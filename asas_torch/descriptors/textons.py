@@ -7,7 +7,6 @@ References:
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 from asas_torch.kernels import fused_cpu
@@ -16,7 +15,7 @@ from ._base import Descriptor
 from ._checks import NotFittedError, check_cells, check_option, check_scales
 from .batching import batch_size, memory_batches
 from .filters import (MR8_SUPPORT, FFTBank, correlate_direct, correlate_fft, correlate_fft_packed, fft_bank_for,
-                      fft_work, mr8_bank)
+                      fft_size, fft_work, mr8_bank)
 from .mirror_fft import MirrorBank, correlate_mirror_packed, mirror_period_size
 
 __all__ = ["MR8", "mr8_responses", "TextonDictionary", "Textons", "texton_histogram"]
@@ -87,9 +86,10 @@ class MR8:
         padded :meth:`bank` needs fewer FFT points (large cells: the mirror
         period grows as ``2 h``, the padded size as ``h + support``)."""
         if (h, w) not in self._mirror:
-            size, groups, padded = mirror_period_size(h, w), self.mirror_groups(), self.bank(h, w)
+            size, groups = mirror_period_size(h, w), self.mirror_groups()
             points = (len(groups) + 1) // 2 * size[0] * size[1]  # two real transforms per complex one
-            cheaper = points <= padded.n_channels * np.prod(padded.size) and min(size) >= self.support
+            padded = (len(self.kernels) + 1) // 2 * fft_size(h + 2 * self.radius) * fft_size(w + 2 * self.radius)
+            cheaper = points <= padded and min(size) >= self.support
             self._mirror[(h, w)] = MirrorBank(self.kernels, groups, size) if cheaper else None
         return self._mirror[(h, w)]
 

@@ -9,6 +9,8 @@ period, each read at four mirrored positions
 
 from __future__ import annotations
 
+from functools import lru_cache
+
 import numba
 import numpy as np
 import torch
@@ -252,17 +254,28 @@ def _mirror_parallel(rows, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_
         _cell_mirror(rows, c, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_sq, resp, views, best, label, out)
 
 
-def _two_views(weights: np.ndarray, dtype):
-    """``(K, 4)`` view weights -> the two views and weights each filter reads."""
-    va, vb = np.zeros(len(weights), np.int64), np.zeros(len(weights), np.int64)
-    wa, wb = np.zeros(len(weights), dtype), np.zeros(len(weights), dtype)
-    for f, row in enumerate(weights):
+@lru_cache(maxsize=16)
+def _mirror_layout(transform: bytes, weights: bytes, n_oriented: int, n_orient: int, dtype: str) -> tuple:
+    """The kernel's per-filter arrays, sorted by transform (built once per
+    bank: ~80 us of NumPy that would otherwise run on every sub-batch):
+    transform, MR8 response, signed, the two views each filter reads and
+    their weights. ``transform`` / ``weights``: the bank's arrays as bytes
+    (int64 ``(K,)``, float64 ``(K, 4)``), so they can key the cache."""
+    tr = np.frombuffer(transform, np.int64)
+    wts = np.frombuffer(weights, np.float64).reshape(len(tr), 4)
+    f = np.arange(len(tr))
+    order = np.argsort(tr, kind="stable")  # filters grouped by transform
+    group = np.where(f < n_oriented, 2 + f // n_orient, f - n_oriented)
+    va, vb = np.zeros(len(tr), np.int64), np.zeros(len(tr), np.int64)
+    wa, wb = np.zeros(len(tr), dtype), np.zeros(len(tr), dtype)
+    for i, row in enumerate(wts[order]):
         used = np.flatnonzero(row)
         if not 1 <= len(used) <= 2:
-            raise ValueError(f"mr8_mirror_histograms: filter {f} reads {len(used)} views, expected 1 or 2")
-        va[f], wa[f] = used[0], row[used[0]]
-        vb[f], wb[f] = used[-1], (row[used[-1]] if len(used) == 2 else 0.0)
-    return va, vb, wa, wb
+            raise ValueError(f"mr8_mirror_histograms: filter {order[i]} reads {len(used)} views, expected 1 or 2")
+        va[i], wa[i] = used[0], row[used[0]]
+        vb[i], wb[i] = used[-1], (row[used[-1]] if len(used) == 2 else 0.0)
+    return (np.ascontiguousarray(tr[order]), np.ascontiguousarray(group[order]),
+            np.ascontiguousarray(f[order] >= n_oriented), va, vb, wa, wb)
 
 
 def mr8_mirror_histograms(packed: torch.Tensor, h: int, w: int, transform: np.ndarray, weights: np.ndarray,
@@ -286,16 +299,14 @@ def mr8_mirror_histograms(packed: torch.Tensor, h: int, w: int, transform: np.nd
     """
     b, c, p, q = packed.shape
     rows = torch.view_as_real(packed.detach().resolve_conj().contiguous()).reshape(b, c, p, 2 * q).numpy()
-    f = np.arange(len(transform))
-    order = np.argsort(transform, kind="stable")  # filters grouped by transform
-    group = np.where(f < n_oriented, 2 + f // n_orient, f - n_oriented)
+    layout = _mirror_layout(np.ascontiguousarray(transform, np.int64).tobytes(),
+                            np.ascontiguousarray(weights, np.float64).tobytes(), int(n_oriented), int(n_orient),
+                            rows.dtype.str)
     t, half_sq, out, counts = _prepare("mr8_mirror_histograms", rows, textons, out)
     # Parallel from one cell per thread, not from the shared PARALLEL_MIN_CELLS:
     # a sub-batch here holds 5-11 cells (the FFT buffers are sized for the
     # cache), and one 50x50 cell is ~70 us of work; measured 1.4x faster per
     # cell end to end on 2 threads.
-    run(_mirror_serial, _mirror_parallel, b, rows, h, w, np.ascontiguousarray(transform[order]),
-        np.ascontiguousarray(group[order]), np.ascontiguousarray(f[order] >= n_oriented),
-        *_two_views(weights[order], rows.dtype), t, half_sq, counts, min_cells=0)
+    run(_mirror_serial, _mirror_parallel, b, rows, h, w, *layout, t, half_sq, counts, min_cells=0)
     counts /= rows.dtype.type(h * w)
     return out
