@@ -143,8 +143,15 @@ class ClassifierConfig:
     #: work); 15 scored best in 5-fold CV grouped by scene on the Mars cells
     #: (docs/results/sweep_defaults.md); with issue 12's HOG (sigmas 1, 2, 4,
     #: mirror symmetry) the leave-sol-range-out CV chose 5 (79.4 % against
-    #: 79.0 % for 15; docs/results/sweep_defaults_sol_range.md).
-    k: int = 5
+    #: 79.0 % for 15), and with class-balanced votes 19 (82.0 %; 11: 81.8,
+    #: 5: 79.8; docs/results/sweep_defaults_sol_range.md).
+    k: int = 19
+    #: Weight of a neighbour's vote: "balanced" divides each class's votes by
+    #: its share of the library (scikit-learn's n / (C n_c)), the decision
+    #: for the per-class average accuracy; "none" counts every vote 1 (the
+    #: thesis). Also for the adaptive IT's leave-one-scene-out predictions.
+    #: Chosen on leave-sol-range-out CV (docs/results/sweep_defaults_sol_range.md).
+    knn_class_weight: Literal["none", "balanced"] = "balanced"
     #: "fixed" uses each rule's threshold; "adaptive" learns thresholds from
     #: the library and re-learns them when it changes; "none" disables IT.
     intensity_thresholding: Literal["none", "fixed", "adaptive"] = "adaptive"

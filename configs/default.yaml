@@ -28,7 +28,8 @@ descriptor:
   kmeans_iters: 100
   parts: [hog, gist, textons]
 classifier:
-  k: 5
+  k: 19
+  knn_class_weight: balanced
   intensity_thresholding: adaptive
   it_rules:
   - source: gravel

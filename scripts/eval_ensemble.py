@@ -99,7 +99,8 @@ def _setup(methods) -> EvalSetup:
     cfg = ClassifierConfig()
     rules = [(r.source, r.target, THESIS_JPL_THRESHOLD if r.threshold is None else r.threshold) for r in cfg.it_rules]
     return EvalSetup(descriptor_factory=None, classes=CLASSES, k=cfg.k, it_rules=rules, svm_kernel=cfg.svm_kernel,
-                     svm_C=cfg.svm_C, adaptive_rule=cfg.adaptive_rule, methods=methods)
+                     svm_C=cfg.svm_C, adaptive_rule=cfg.adaptive_rule, knn_class_weight=cfg.knn_class_weight,
+                     methods=methods)
 
 
 def _descriptors(name: str, train: LabelledCells, test: LabelledCells):
@@ -119,15 +120,17 @@ def run_fold(train: LabelledCells, test: LabelledCells, out: Path, epochs: int |
     out.mkdir(parents=True, exist_ok=True)
     np.save(out / "labels.npy", np.asarray(test.labels))
     n = len(CLASSES)
-    for name, methods in (("hog", ("svm", "knn_it_adaptive")), ("hog_textons", ("svm",))):
-        if (out / f"svm_{name}.npz").exists():
+    # A part is done when all its files are there (delete one to recompute it).
+    for name, methods, files in (("hog", ("svm", "knn_it_adaptive"), ("svm_hog", "knn_it_hog")),
+                                 ("hog_textons", ("svm",), ("svm_hog_textons",))):
+        if all((out / f"{f}.npz").exists() for f in files):
             continue
         t0 = time.perf_counter()
         _, d_tr, d_te = _descriptors(name, train, test)
         res = method_probas(_setup(methods), train, d_tr, test, d_te, n, seed=0)
         if "knn_it_adaptive" in res:
             _save(out / f"knn_it_{name}.npz", *res["knn_it_adaptive"])
-        _save(out / f"svm_{name}.npz", *res["svm"])  # last: its presence means the part is done
+        _save(out / f"svm_{name}.npz", *res["svm"])
         print(f"  {name}: {time.perf_counter() - t0:.0f} s", flush=True)
     if not (out / "cnn_tta.npz").exists():
         params = dict(cnn_variants.VARIANTS["cell"], **({"epochs": epochs} if epochs else {}))
@@ -224,7 +227,7 @@ def speed(cells: LabelledCells, n_cells: int = 512, repeats: int = 5) -> dict:
         parts[f"descriptor {name}"] = lambda desc=desc: describe_cells(desc, test.cells)
         parts[f"SVM on {name}"] = lambda svm=svm, d=d_te: svm.predict_proba(d)
         if name == "hog":
-            knn = KNNClassifier(cfg.k, proba_weights="distance").fit(d_tr, train.labels, len(CLASSES))
+            knn = KNNClassifier(cfg.k, proba_weights="distance", class_weight=cfg.knn_class_weight).fit(d_tr, train.labels, len(CLASSES))
             parts["k-NN on hog"] = lambda knn=knn, d=d_te: (knn.predict(d), knn.predict_proba(d))
     for tta in (False, True):
         clf = cnn_variants.CNNClassifier(input_norm="cell", tta=tta)
@@ -300,12 +303,12 @@ def write_report(results: dict, protos: dict, rates: dict, oracles: dict, overla
              "trains its default variant (`input_norm=\"cell\"`, at most 20 epochs, validation on held-out "
              f"training sols, seed 0, 1 torch thread), the SVM ({cfg.svm_kernel}, C = {cfg.svm_C:g}, the config "
              "default) on default HOG and on fused HOG + Textons (dictionary and scaling fitted on the training "
-             f"cells), k-NN + adaptive IT (k = {cfg.k}) on HOG. Ensembles `A + B` average the members' `predict_proba` with equal weights (no "
+             f"cells), k-NN + adaptive IT (k = {cfg.k}, {cfg.knn_class_weight} votes) on HOG. Ensembles `A + B` average the members' `predict_proba` with equal weights (no "
              "weight or temperature tuned on anything; the SVM's softmax of decision values is far less "
              "peaked than the CNN's softmax, so the CNN weighs more where it is sure); `vote of` rows take the "
              "members' majority (ties to the larger mean probability), free of those scales. Every row, single methods included, predicts the argmax of its "
              "(averaged) probabilities; `(own predict)` rows give the method's own `predict` (the SVM's "
-             "one-vs-one vote, k-NN's majority: the numbers `asas eval` and docs/results/features_sol_split.json "
+             "one-vs-one vote, k-NN's (weighted) vote: the numbers `asas eval` and docs/results/features_sol_split.json "
              "report, which they equal; the CNN rows equal the `cell` rows of docs/results/cnn_variants.md). Pooled per-class accuracy (%) over "
              "the test cells of all folds, confusions summed over folds.", "",
              *[f"- `{p}`: {d}." for p, d in protos.items()], "",

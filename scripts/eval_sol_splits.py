@@ -95,7 +95,7 @@ def main(argv=None) -> int:
         for proto in protos:
             setup = EvalSetup(descriptor_factory=lambda d=dcfg: build_descriptor(d), classes=CLASSES, k=cfg.k,
                               it_rules=rules, svm_kernel=cfg.svm_kernel, svm_C=cfg.svm_C, methods=METHODS,
-                              descriptor_name=name, adaptive_rule=cfg.adaptive_rule,
+                              descriptor_name=name, adaptive_rule=cfg.adaptive_rule, knn_class_weight=cfg.knn_class_weight,
                               homogeneous=dcfg["name"] in ("hog", "gist"),
                               calibration=cfg.calibration if name == "hog" else "none")
             t0 = time.perf_counter()
@@ -112,7 +112,7 @@ def main(argv=None) -> int:
           f"{len(cells)} Mars cells ({', '.join(f'{c} {n}' for c, n in cells.counts().items())}). "
           "Pooled per-class average accuracy (%), minimum class in brackets; `sol-range`: 5-fold "
           "leave-sol-range-out CV; `sol`: train on the earlier sols, test on the later ones; `scene`: 5-fold CV "
-          f"grouped by panorama. k = {cfg.k}, IT gravel->bedrock (fixed 0.56 / adaptive loo), SVM "
+          f"grouped by panorama. k = {cfg.k} ({cfg.knn_class_weight} votes), IT gravel->bedrock (fixed 0.56 / adaptive loo), SVM "
           f"{cfg.svm_kernel} C = {cfg.svm_C:g} (the defaults). cells/s: descriptor (one pass) / k-NN+IT adaptive / SVM prediction, 2 shared cores. "
           "Command: `python scripts/eval_sol_splits.py`.", "",
           "| descriptor | protocol | " + " | ".join(METHODS) + " | descriptor cells/s | k-NN+IT cells/s | SVM cells/s |",

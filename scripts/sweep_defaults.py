@@ -8,7 +8,7 @@ the winner of the previous ones):
 
 1. intensity normalisation (per source image / none) x HOG histogram
    normalisation (none / l1 / l2), all methods;
-2. k of the k-NN (1 .. 101);
+2. k of the k-NN (1 .. 101) x its vote weighting (none / balanced);
 3. IT rules (which class pairs, fixed 0.56 vs adaptive loo / youden);
 4. SVM kernel x C.
 
@@ -115,20 +115,29 @@ def main(argv=None) -> int:
                f"(best mean of k-NN and k-NN+IT adaptive).", ""]
     hog = {"name": "hog", "normalize": hnorm}
 
-    # 2. k
-    ks = (1, 3, 5, 9, 15, 25, 35, 51, 75, 101)
-    md += ["## 2. k of the k-NN (no IT)", "", "| k | " + " | ".join(map(str, ks)) + " |",
-           "|---|" + "---|" * len(ks)]
+    # 2. k x the k-NN's vote weighting
+    ks = (1, 3, 5, 7, 9, 11, 15, 19, 25, 35, 51, 75, 101)
+    weightings = ("none", "balanced")
+    md += ["## 2. k of the k-NN x vote weighting (no IT)", "",
+           "`none`: every vote 1 (the thesis); `balanced`: each class's votes divided by its share of the "
+           "training cells (`classifier.knn_class_weight`).", "",
+           "| votes | " + " | ".join(f"k={k}" for k in ks) + " |", "|---|" + "---|" * len(ks)]
     ks_avg, ks_min = {}, {}
-    for k in ks:
-        m = cross_validate(cells, hog, CLASSES, methods=("knn",), k=k, intensity_normalization=inorm, **kw)
-        ks_avg[k], ks_min[k] = m["methods"]["knn"]["average"], m["methods"]["knn"]["minimum"]
-        print(f"[2] k={k}: {pct(ks_avg[k])}")
-    md.append("| average | " + " | ".join(pct(ks_avg[k]) for k in ks) + " |")
-    md.append("| minimum | " + " | ".join(pct(ks_min[k]) for k in ks) + " |")
-    best_k = max(ks, key=lambda k: (round(ks_avg[k], 3), -k))
-    results["sweep_k"] = {"average": ks_avg, "minimum": ks_min, "chosen": best_k}
-    md += ["", f"Chosen: **k = {best_k}** (best average, rounded to 0.1 points; ties to the smaller k).", ""]
+    for cw in weightings:
+        for k in ks:
+            m = cross_validate(cells, hog, CLASSES, methods=("knn",), k=k, intensity_normalization=inorm,
+                               knn_class_weight=cw, **kw)
+            ks_avg[cw, k], ks_min[cw, k] = m["methods"]["knn"]["average"], m["methods"]["knn"]["minimum"]
+            print(f"[2] {cw} k={k}: {pct(ks_avg[cw, k])}")
+        md.append(f"| {cw} | " + " | ".join(f"{pct(ks_avg[cw, k])} ({pct(ks_min[cw, k])})" for k in ks) + " |")
+    # Best average rounded to 0.1 points; ties to unweighted votes, then the smaller k.
+    best_cw, best_k = max(ks_avg, key=lambda ck: (round(ks_avg[ck], 3), -weightings.index(ck[0]), -ck[1]))
+    results["sweep_k"] = {"average": {f"{c} {k}": v for (c, k), v in ks_avg.items()},
+                          "minimum": {f"{c} {k}": v for (c, k), v in ks_min.items()},
+                          "chosen": best_k, "chosen_knn_class_weight": best_cw}
+    md += ["", f"Chosen: **k = {best_k}, votes {best_cw}** (best average, rounded to 0.1 points; ties to "
+               "unweighted votes, then the smaller k).", ""]
+    kw["knn_class_weight"] = best_cw
 
     # 3. IT rules
     rule_sets = {
@@ -181,6 +190,7 @@ def main(argv=None) -> int:
                             "chosen": list(best_svm)}
     md += ["", f"Chosen: **{best_svm[0]}, C = {best_svm[1]:g}**.", ""]
     results["chosen"] = {"intensity_normalization": inorm, "hog_normalize": hnorm, "k": best_k,
+                         "knn_class_weight": best_cw,
                          "it_rules": best_rules, "svm_kernel": best_svm[0], "svm_C": best_svm[1]}
     results["seconds"] = time.perf_counter() - t_start
     md += [f"Total time {results['seconds'] / 60:.1f} min on a shared 2-core machine."]
@@ -188,7 +198,7 @@ def main(argv=None) -> int:
         # The chosen defaults, also on the one train-earlier / test-later split.
         m = cross_validate(cells, hog, CLASSES, k=best_k, it_rules=rule_sets[best_rules],
                            intensity_normalization=inorm, svm_kernel=best_svm[0], svm_C=best_svm[1],
-                           split="sol", seed=args.seed)
+                           knn_class_weight=best_cw, split="sol", seed=args.seed)
         p = m["protocol"]
         results["sol_split"] = {"protocol": p, **{k: (v["average"], v["minimum"]) for k, v in m["methods"].items()}}
         md += ["## 5. The chosen defaults on the sol split", "",

@@ -86,7 +86,7 @@ def classical(train, test, cfg) -> dict:
     d_te = describe(desc, test.cells)
     hog_rate = rate(lambda c: describe(desc, c), test.cells)
     out = {}
-    knn = KNNClassifier(cfg.classifier.k).fit(d_tr, train.labels, len(CLASSES))
+    knn = KNNClassifier(cfg.classifier.k, class_weight=cfg.classifier.knn_class_weight).fit(d_tr, train.labels, len(CLASSES))
     out["hog_knn"] = scored(test.labels, knn.predict(d_te))
     out["hog_knn"]["cells_per_s_end_to_end"] = 1 / (1 / hog_rate + 1 / rate(knn.predict, d_te))
     svm = SVMClassifier(cfg.classifier.svm_kernel, cfg.classifier.svm_C).fit(d_tr, train.labels, len(CLASSES))

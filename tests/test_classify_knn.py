@@ -377,7 +377,7 @@ class TestKNNScikitLearnContract:
 
         clf = KNNClassifier(k=7, chunk_size=33, proba_weights="distance")
         assert isinstance(clf, BaseEstimator) and is_classifier(clf)
-        assert clf.get_params() == {"k": 7, "chunk_size": 33, "proba_weights": "distance"}
+        assert clf.get_params() == {"k": 7, "chunk_size": 33, "proba_weights": "distance", "class_weight": None}
         X, y = self._data()
         fitted = clf.fit(X, y)
         twin = clone(fitted)

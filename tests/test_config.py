@@ -29,7 +29,9 @@ def test_defaults_are_the_thesis_choices():
     assert cfg.descriptor.ri == "local"
     # k and intensity normalisation: chosen by grouped CV on the Mars cells
     # (docs/results/sweep_defaults.md), not the thesis's 25 / per-image.
-    assert cfg.classifier.k == 5  # re-chosen on the sol-range split with issue 12's HOG
+    # k and the vote weighting: re-chosen on the sol-range split (issue 12,
+    # docs/results/sweep_defaults_sol_range.md), not the thesis's plain vote.
+    assert cfg.classifier.k == 19 and cfg.classifier.knn_class_weight == "balanced"
     assert cfg.preprocess.intensity_normalization == "none"
     assert cfg.traffic.queue_size == 20
     assert cfg.pipeline.big_grid == 3

@@ -12,7 +12,7 @@ from typing import Any, Sequence
 
 import torch
 
-from .knn import KNNClassifier, loo_neighbors, vote
+from .knn import KNNClassifier, class_vote_weights, loo_neighbors, vote
 from .library import TerrainLibrary
 from .svm import SVMClassifier
 from .thresholding import IntensityThresholder, relabel_probabilities
@@ -67,6 +67,12 @@ class TerrainClassifier:
         chunk_size: k-NN query chunk.
         svm_kernel, svm_C: SVM parameters (``method="svm"``).
         adaptive_rule: ``"loo"`` or ``"youden"`` (adaptive IT).
+        knn_class_weight: None / ``"none"`` (every vote 1, the thesis) or
+            ``"balanced"`` (votes divided by their class's library share,
+            :func:`~asas_torch.classify.knn.class_vote_weights`), for the
+            k-NN and the adaptive IT's leave-one-scene-out votes. Re-learned
+            with the library's counts on every change (the config default,
+            via :meth:`from_config`, is ``"balanced"``).
 
     Example:
         >>> lib = TerrainLibrary(torch.tensor([[0.0], [1.0]]), torch.tensor([0, 1]), torch.tensor([0.3, 0.7]),
@@ -87,6 +93,7 @@ class TerrainClassifier:
         svm_kernel: str = "linear",
         svm_C: float = 3.0,
         adaptive_rule: str = "loo",
+        knn_class_weight: str | None = None,
     ):
         if method not in METHODS:
             raise ValueError(f"method: {method!r} is not one of {', '.join(METHODS)}")
@@ -99,6 +106,8 @@ class TerrainClassifier:
         self.svm_kernel = svm_kernel
         self.svm_C = svm_C
         self.adaptive_rule = adaptive_rule
+        self.knn_class_weight = knn_class_weight
+        class_vote_weights(torch.zeros(1, dtype=torch.int64), 1, knn_class_weight)  # refuse a bad name now
         self._fitted_version: int | None = None
         self._fitted_id: int | None = None
 
@@ -115,6 +124,7 @@ class TerrainClassifier:
             svm_kernel=config.svm_kernel,
             svm_C=config.svm_C,
             adaptive_rule=config.adaptive_rule,
+            knn_class_weight=config.knn_class_weight,
         )
 
     # ------------------------------------------------------------------ fit
@@ -140,7 +150,8 @@ class TerrainClassifier:
         n_classes = len(lib.classes)
         if self.method == "knn":
             lib.check_k(self.k)  # warns when k exceeds the library
-            self.model_ = KNNClassifier(self.k, self.chunk_size).fit(lib.descriptors, lib.labels, n_classes)
+            self.model_ = KNNClassifier(self.k, self.chunk_size, class_weight=self.knn_class_weight).fit(
+                lib.descriptors, lib.labels, n_classes)
         else:
             self.model_ = SVMClassifier(self.svm_kernel, self.svm_C).fit(lib.descriptors, lib.labels, n_classes)
         rules = self._rules_idx()
@@ -148,7 +159,8 @@ class TerrainClassifier:
         if self.intensity_thresholding == "adaptive" and self.adaptive_rule == "loo" and rules:
             # The library's own predictions, each cell voted on by other scenes only.
             idx = loo_neighbors(lib.descriptors, self.k, lib.groups, 1024)
-            loo = vote(lib.labels[idx], n_classes)[0] if idx.shape[1] else lib.labels.clone()
+            weights = class_vote_weights(lib.labels, n_classes, self.knn_class_weight)
+            loo = vote(lib.labels[idx], n_classes, weights)[0] if idx.shape[1] else lib.labels.clone()
         self.thresholder_ = IntensityThresholder(rules, self.intensity_thresholding, self.adaptive_rule).fit(
             lib.intensities, lib.labels, loo
         )

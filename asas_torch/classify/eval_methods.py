@@ -12,7 +12,7 @@ import numpy as np
 import torch
 
 from .eval_setup import CALIBRATED_METHODS, EvalSetup
-from .knn import KNNClassifier, loo_neighbors, vote
+from .knn import KNNClassifier, class_vote_weights, loo_neighbors, vote
 from .selection import select_k
 from .svm import SVMClassifier
 from .thresholding import IntensityThresholder, relabel_probabilities
@@ -58,14 +58,15 @@ def group_ids(groups) -> torch.Tensor:
     return torch.tensor([-1 if g is None else names.setdefault(g, len(names)) for g in groups], dtype=torch.int64)
 
 
-def library_loo_predictions(descriptors, labels, groups, k: int, n_classes: int) -> torch.Tensor:
+def library_loo_predictions(descriptors, labels, groups, k: int, n_classes: int,
+                            class_weight: str | None = None) -> torch.Tensor:
     """k-NN predictions of each library cell from the cells of *other*
     groups (scenes): the library's own honest predictions, for the ``loo``
-    adaptive IT rule."""
+    adaptive IT rule (votes weighted as the k-NN's, ``class_weight``)."""
     gid = None if groups is None else group_ids(groups)
     idx = loo_neighbors(descriptors, k, gid)
     labels = torch.as_tensor(labels, dtype=torch.int64)
-    return vote(labels[idx], n_classes)[0]
+    return vote(labels[idx], n_classes, class_vote_weights(labels, n_classes, class_weight))[0]
 
 
 def _thresholder(setup: EvalSetup, rules, mode: str, train, d_tr, n_classes: int) -> IntensityThresholder:
@@ -74,7 +75,7 @@ def _thresholder(setup: EvalSetup, rules, mode: str, train, d_tr, n_classes: int
     leave-scene-out k-NN predictions."""
     loo = None
     if mode == "adaptive" and setup.adaptive_rule == "loo":
-        loo = library_loo_predictions(d_tr, train.labels, train.groups, setup.k, n_classes)
+        loo = library_loo_predictions(d_tr, train.labels, train.groups, setup.k, n_classes, setup.knn_class_weight)
     return IntensityThresholder(rules, mode, setup.adaptive_rule).fit(train.intensities, train.labels, loo)
 
 
@@ -133,14 +134,15 @@ def run_split(train, test, setup: EvalSetup, seed: int, timings: dict,
         timings["predict_s"][name] += seconds
 
     methods = set(setup.methods)
+    cw = setup.knn_class_weight
     knn_needed = methods & {"knn", "knn_it_fixed", "knn_it_adaptive"}
     if "nn" in methods:
         t0 = time.perf_counter()
-        pred = KNNClassifier(1).fit(d_tr, y_tr, n_classes).predict(d_te)
+        pred = KNNClassifier(1, class_weight=cw).fit(d_tr, y_tr, n_classes).predict(d_te)
         record("nn", pred, time.perf_counter() - t0)
     if knn_needed:
         t0 = time.perf_counter()
-        knn_pred = KNNClassifier(setup.k).fit(d_tr, y_tr, n_classes).predict(d_te)
+        knn_pred = KNNClassifier(setup.k, class_weight=cw).fit(d_tr, y_tr, n_classes).predict(d_te)
         t_knn = time.perf_counter() - t0
         if "knn" in methods:
             record("knn", knn_pred, t_knn)
@@ -155,9 +157,9 @@ def run_split(train, test, setup: EvalSetup, seed: int, timings: dict,
                 timings.setdefault("thresholds", {}).setdefault(name, []).append(it.thresholds_)
     if "knn_cv" in methods:
         inner = min(5, len(set(train_n.groups)))
-        best_k, _ = select_k(d_tr, y_tr, train_n.groups, setup.ks, inner, n_classes, seed)
+        best_k, _ = select_k(d_tr, y_tr, train_n.groups, setup.ks, inner, n_classes, seed, class_weight=cw)
         t0 = time.perf_counter()
-        pred = KNNClassifier(best_k).fit(d_tr, y_tr, n_classes).predict(d_te)
+        pred = KNNClassifier(best_k, class_weight=cw).fit(d_tr, y_tr, n_classes).predict(d_te)
         record("knn_cv", pred, time.perf_counter() - t0)
         timings.setdefault("chosen_k", []).append(best_k)
     if methods & {"svm", "svm_it_adaptive"}:
@@ -196,10 +198,11 @@ def method_probas(setup: EvalSetup, train, d_tr, test, d_te, n_classes: int, see
     y_tr = train.labels
     out = {}
     if "nn" in methods:
-        clf = KNNClassifier(1, proba_weights="distance").fit(d_tr, y_tr, n_classes)
+        clf = KNNClassifier(1, proba_weights="distance", class_weight=setup.knn_class_weight).fit(d_tr, y_tr, n_classes)
         out["nn"] = (clf.predict(d_te), clf.predict_proba(d_te))
     if methods & {"knn", "knn_it_fixed", "knn_it_adaptive"}:
-        clf = KNNClassifier(setup.k, proba_weights="distance").fit(d_tr, y_tr, n_classes)
+        clf = KNNClassifier(setup.k, proba_weights="distance", class_weight=setup.knn_class_weight).fit(
+            d_tr, y_tr, n_classes)
         pred, proba = clf.predict(d_te), clf.predict_proba(d_te)
         if "knn" in methods:
             out["knn"] = (pred, proba)

@@ -52,6 +52,10 @@ class EvalSetup:
     ks: Sequence[int] = DEFAULT_KS
     descriptor_name: str = ""
     adaptive_rule: str = "loo"
+    #: Vote weighting of nn / knn / knn_cv and of the adaptive IT's
+    #: leave-one-scene-out votes: None (every vote 1) or ``"balanced"``
+    #: (:func:`~asas_torch.classify.knn.class_vote_weights`).
+    knn_class_weight: str | None = None
     #: Training epochs of the ``cnn`` method.
     cnn_epochs: int = 12
     #: Calibrated confidence (:mod:`~asas_torch.classify.calibration`):

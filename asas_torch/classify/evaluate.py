@@ -154,6 +154,7 @@ def evaluate(train, setup: EvalSetup, test=None, folds: int = 5, seed: int = 0, 
         "protocol": protocol,
         "methods": methods,
         "k": setup.k,
+        "knn_class_weight": setup.knn_class_weight or "none",
         "it_rules": [list(r) for r in setup.it_rules],
         "intensity_normalization": setup.intensity_normalization,
         "svm": {"kernel": setup.svm_kernel, "C": setup.svm_C},
@@ -180,7 +181,8 @@ def cross_validate(cells, descriptor_config, classes=None, methods=REQUIRED_METH
                    k: int = 15, it_rules=(("gravel", "bedrock", None),), intensity_normalization: str = "none",
                    adaptive_rule: str = "loo", svm_kernel: str = "linear", svm_C: float = 3.0,
                    test=None, group_by: str = "scene", split: str | None = None, calibration: str = "none",
-                   sol_cut: int | None = None, calibration_groups: str = "auto") -> dict:
+                   sol_cut: int | None = None, calibration_groups: str = "auto",
+                   knn_class_weight: str | None = None) -> dict:
     """:func:`evaluate` for a descriptor config (dict or DescriptorConfig):
     the one-call form the sweep scripts use. HOG and GIST use the exact
     one-pass shortcut (``homogeneous``); textons are refitted per fold."""
@@ -192,7 +194,7 @@ def cross_validate(cells, descriptor_config, classes=None, methods=REQUIRED_METH
         it_rules=it_rules, intensity_normalization=intensity_normalization, svm_kernel=svm_kernel, svm_C=svm_C,
         methods=methods, descriptor_name=cfg.get("name", ""), adaptive_rule=adaptive_rule,
         homogeneous=cfg.get("name") in ("hog", "gist"), calibration=calibration,
-        calibration_groups=calibration_groups,
+        calibration_groups=calibration_groups, knn_class_weight=knn_class_weight,
     )
     return evaluate(cells, setup, test=test, folds=folds, seed=seed, progress=False, group_by=group_by,
                     split=split, sol_cut=sol_cut)

@@ -41,7 +41,7 @@ from asas_torch.kernels import fused_cpu
 
 from .knn_tiles import PreparedLibrary, tiled_search
 
-__all__ = ["knn_search", "vote", "KNNClassifier", "loo_neighbors", "PreparedLibrary"]
+__all__ = ["knn_search", "vote", "class_vote_weights", "KNNClassifier", "loo_neighbors", "PreparedLibrary"]
 
 #: Libraries under this many rows per neighbour take one plain ``topk``.
 _MIN_ROWS_PER_K = 16
@@ -158,19 +158,49 @@ def knn_search(
     return out_d, out_i
 
 
-def vote(neighbor_labels: torch.Tensor, n_classes: int) -> tuple[torch.Tensor, torch.Tensor]:
+def class_vote_weights(labels: torch.Tensor, n_classes: int, class_weight: str | None) -> torch.Tensor | None:
+    """Per-class vote weights ``(C,)`` float64 for a library's ``labels``:
+    None for ``class_weight`` None or ``"none"`` (the config's spelling;
+    plain majority); for ``"balanced"``
+    scikit-learn's ``n / (C' * n_c)`` (``C'`` the classes present, 0 for an
+    absent class), so a vote share divided by the class's library share:
+    the decision that maximises the per-class average accuracy (equal
+    priors) rather than the overall accuracy.
+
+    Example:
+        >>> class_vote_weights(torch.tensor([0, 0, 0, 1]), 2, "balanced").tolist()
+        [0.6666666666666666, 2.0]
+    """
+    if class_weight is None or class_weight == "none":
+        return None
+    if class_weight != "balanced":
+        raise ValueError(f"class_weight: {class_weight!r} is not one of 'balanced', 'none', None")
+    counts = torch.bincount(labels.reshape(-1).cpu(), minlength=n_classes).to(torch.float64)
+    present = counts > 0
+    w = torch.zeros(n_classes, dtype=torch.float64)
+    w[present] = counts.sum() / (int(present.sum()) * counts[present])
+    return w.to(labels.device)
+
+
+def vote(neighbor_labels: torch.Tensor, n_classes: int,
+         class_weights: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
     """Majority vote over sorted neighbours; ties go to the class whose
     nearest member is nearer.
 
     Args:
         neighbor_labels: ``(M, k)`` int64 class indices, nearest first.
         n_classes: number of classes ``C``.
+        class_weights: ``(C,)`` weight of one vote per class
+            (:func:`class_vote_weights`); None counts every vote as 1.
 
     Returns:
-        ``(predictions (M,), vote shares (M, C))``; the shares sum to 1.
+        ``(predictions (M,), vote shares (M, C))``; the shares (of the
+        weighted votes) sum to 1.
 
     Example:
         >>> vote(torch.tensor([[1, 0, 0, 1]]), 2)[0].tolist()  # 2-2 tie, class 1 is nearest
+        [1]
+        >>> vote(torch.tensor([[0, 0, 1]]), 2, torch.tensor([0.6, 3.0]))[0].tolist()  # 1.2 against 3.0
         [1]
     """
     m, k = neighbor_labels.shape
@@ -179,8 +209,16 @@ def vote(neighbor_labels: torch.Tensor, n_classes: int) -> tuple[torch.Tensor, t
     # k - first position of the class among the neighbours (0 when absent).
     rank = torch.arange(k, 0, -1, device=neighbor_labels.device).expand(m, k)
     closeness = torch.zeros_like(counts).scatter_reduce_(1, neighbor_labels, rank, reduce="amax")
-    score = counts * (k + 1) + closeness
-    return score.argmax(1), counts.to(torch.float32) / k
+    if class_weights is None:
+        score = counts * (k + 1) + closeness
+        return score.argmax(1), counts.to(torch.float32) / k
+    weighted = counts.to(torch.float64) * torch.as_tensor(class_weights, dtype=torch.float64,
+                                                          device=counts.device)
+    # Equal weighted counts (to rounding) are a tie: the nearer class wins.
+    top = weighted.max(1, keepdim=True).values
+    tied = (weighted > 0) & (weighted >= top * (1.0 - 1e-9))
+    pred = torch.where(tied, closeness, -1).argmax(1)
+    return pred, (weighted / weighted.sum(1, keepdim=True)).to(torch.float32)
 
 
 def _like_input(x: torch.Tensor, ref: Any) -> Any:
@@ -205,11 +243,17 @@ class KNNClassifier(ClassifierMixin, BaseEstimator):
             distance), the input of calibration
             (:mod:`asas_torch.classify.calibration`). ``predict`` is the
             majority vote either way.
+        class_weight: None (every vote counts 1, the thesis's vote) or
+            ``"balanced"``: each vote weighted by ``n / (C * n_c)`` of its
+            class in the library (:func:`class_vote_weights`), in
+            :meth:`predict` and :meth:`predict_proba` alike; for libraries
+            whose classes are unequally represented.
 
     Attributes (learned in :meth:`fit`):
         X_: ``(N, D)`` the library (float64 if given so, else float32), on
             the device ``X`` was on; ``y_``: ``(N,)`` int64 labels there.
         n_classes_, classes_: the number of classes and ``arange(n_classes_)``.
+        class_weights_: ``(C,)`` float64 vote weights, or None.
         sq_norms_: ``(N,)`` squared row norms; ``prepared_``: the library in
             the layout of the distance product (:class:`PreparedLibrary`).
 
@@ -222,10 +266,12 @@ class KNNClassifier(ClassifierMixin, BaseEstimator):
         [1]
     """
 
-    def __init__(self, k: int = 25, chunk_size: int = 4096, proba_weights: str = "uniform"):
+    def __init__(self, k: int = 25, chunk_size: int = 4096, proba_weights: str = "uniform",
+                 class_weight: str | None = None):
         self.k = k
         self.chunk_size = chunk_size
         self.proba_weights = proba_weights
+        self.class_weight = class_weight
 
     def fit(self, X: Any, y: Any, n_classes: int | None = None) -> "KNNClassifier":
         """Store the library.
@@ -258,6 +304,7 @@ class KNNClassifier(ClassifierMixin, BaseEstimator):
         self.y_ = y_t.clone()
         self.n_classes_ = n_classes
         self.classes_ = np.arange(n_classes)
+        self.class_weights_ = class_vote_weights(self.y_, n_classes, self.class_weight)
         self.sq_norms_ = (self.X_ * self.X_).sum(1)
         self.prepared_ = PreparedLibrary(self.X_, self.sq_norms_)
         return self
@@ -282,7 +329,7 @@ class KNNClassifier(ClassifierMixin, BaseEstimator):
 
     def predict_with_confidence(self, X: Any):
         """``(labels (M,), confidence (M,))``; confidence is the winner's vote share."""
-        pred, share = vote(self._neighbor_labels(X), self.n_classes_)
+        pred, share = vote(self._neighbor_labels(X), self.n_classes_, self.class_weights_)
         conf = share.gather(1, pred.unsqueeze(1)).squeeze(1)
         return _like_input(pred, X), _like_input(conf, X)
 
@@ -290,12 +337,14 @@ class KNNClassifier(ClassifierMixin, BaseEstimator):
         """Vote shares ``(M, C)`` (``proba_weights="uniform"``) or
         distance-weighted vote shares (``"distance"``); rows sum to 1."""
         if self.proba_weights == "uniform":
-            return _like_input(vote(self._neighbor_labels(X), self.n_classes_)[1], X)
+            return _like_input(vote(self._neighbor_labels(X), self.n_classes_, self.class_weights_)[1], X)
         if self.proba_weights != "distance":
             raise ValueError(f"proba_weights: {self.proba_weights!r} is not one of uniform, distance")
         d, idx = self._search(X, self._k(None), exact=True)
         eps = 1e-3 * d[:, -1:].clamp_min(1e-12)
         w = 1.0 / (d + eps)
+        if self.class_weights_ is not None:
+            w = w * self.class_weights_.to(w.dtype)[self.y_[idx]]
         onehot = torch.nn.functional.one_hot(self.y_[idx], self.n_classes_).to(w.dtype)
         p = (onehot * w.unsqueeze(-1)).sum(1)
         return _like_input((p / p.sum(1, keepdim=True)).to(torch.float32), X)

@@ -19,7 +19,7 @@ from typing import Any, Sequence
 import numpy as np
 import torch
 
-from .knn import knn_search, vote
+from .knn import class_vote_weights, knn_search, vote
 from .metrics import confusion_matrix, per_class_accuracy
 
 __all__ = ["grouped_folds", "select_k", "DEFAULT_KS", "sol_cut", "sol_split", "sol_range_folds", "SolSplitError"]
@@ -173,6 +173,7 @@ def select_k(
     n_classes: int | None = None,
     seed: int = 0,
     folds=None,
+    class_weight: str | None = None,
 ) -> tuple[int, dict[int, float]]:
     """The k with the best pooled per-class average accuracy in grouped CV.
 
@@ -180,6 +181,9 @@ def select_k(
         X: ``(N, D)`` descriptors; y: ``(N,)`` class indices; groups: ``N`` names.
         ks: candidate k (those above a fold's library size are clipped).
         folds: precomputed (train, test) index pairs (else :func:`grouped_folds`).
+        class_weight: the k-NN's vote weighting (None or ``"balanced"``,
+            :func:`~asas_torch.classify.knn.class_vote_weights`, from each
+            fold's training labels).
 
     Returns:
         ``(best_k, {k: average accuracy})``; ties go to the smaller k.
@@ -195,8 +199,9 @@ def select_k(
         kmax = min(max(ks), len(tr))
         _, idx = knn_search(Xt[te_t], Xt[tr_t], kmax)
         nl = yt[tr_t][idx]
+        weights = class_vote_weights(yt[tr_t], n_classes, class_weight)
         for k in ks:
-            pred, _ = vote(nl[:, : min(k, kmax)], n_classes)
+            pred, _ = vote(nl[:, : min(k, kmax)], n_classes, weights)
             conf[k] += confusion_matrix(yt[te_t], pred, n_classes)
     scores = {}
     for k in ks:

@@ -92,6 +92,7 @@ def run(args: argparse.Namespace) -> int:
         intensity_normalization=cfg.preprocess.intensity_normalization,
         svm_kernel=cfg.classifier.svm_kernel, svm_C=cfg.classifier.svm_C, methods=methods,
         chunk_size=dcfg.chunk_size, descriptor_name=dcfg.name, adaptive_rule=cfg.classifier.adaptive_rule,
+        knn_class_weight=cfg.classifier.knn_class_weight,
         homogeneous=dcfg.name in ("hog", "gist"), cnn_epochs=args.cnn_epochs,
         calibration=args.calibration or cfg.classifier.calibration,
     )

@@ -31,7 +31,8 @@ descriptor:
   - gist
   - textons
 classifier:
-  k: 5
+  k: 19
+  knn_class_weight: balanced
   intensity_thresholding: adaptive
   it_rules:
   - source: gravel
