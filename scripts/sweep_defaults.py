@@ -10,7 +10,9 @@ the winner of the previous ones):
    normalisation (none / l1 / l2), all methods;
 2. k of the k-NN (1 .. 101) x its vote weighting (none / balanced);
 3. IT rules (which class pairs, fixed 0.56 vs adaptive loo / youden);
-4. SVM kernel x C.
+4. SVM kernel x C;
+5. (sol-range) the chosen defaults on the sol split, and 6. a nested check
+   of section 2 (weighting and k chosen inside each outer fold).
 
 With ``--group-by sol-range`` the same sweeps run on leave-sol-range-out
 cross-validation (``--folds`` contiguous sol ranges of about equal cell
@@ -33,6 +35,8 @@ import json
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
@@ -209,10 +213,47 @@ def main(argv=None) -> int:
                "| " + " | ".join(REQUIRED_METHODS) + " |", "|" + "---|" * len(REQUIRED_METHODS),
                "| " + " | ".join(f"{pct(m['methods'][k]['average'])} ({pct(m['methods'][k]['minimum'])})"
                                  for k in REQUIRED_METHODS) + " |", ""]
+    if by_sol:
+        md += nested_check(cells, args, inorm, hog, rule_sets[best_rules], ks, weightings, results)
     (out / f"{stem}.md").write_text("\n".join(md) + "\n")
     (out / f"{stem}.json").write_text(json.dumps(results, indent=2, default=str))
     print(json.dumps(results["chosen"]))
     return 0
+
+
+def nested_check(cells, args, inorm, hog, rules, ks, weightings, results) -> list[str]:
+    """Section 6: the k-NN's vote weighting and k chosen *inside* each outer
+    sol-range fold (by a 4-fold leave-sol-range-out CV of its training part,
+    the rule of section 2), then k-NN+IT scored on the outer test fold: how
+    much of section 2's winner is the optimism of choosing on the folds that
+    score it."""
+    from asas_torch.classify.evaluate import cross_validate
+    from asas_torch.classify.metrics import summarize
+    from asas_torch.classify.selection import sol_range_folds
+
+    outer, _ = sol_range_folds(cells.sols, args.folds)
+    conf, chosen = 0, []
+    for tr, te in outer:
+        train = cells.subset(tr)
+        inner = {(cw, k): cross_validate(train, hog, CLASSES, methods=("knn",), k=k, intensity_normalization=inorm,
+                                         knn_class_weight=cw, folds=4, group_by="sol-range")["methods"]["knn"]["average"]
+                 for cw in weightings for k in ks}
+        cw, k = max(inner, key=lambda ck: (round(inner[ck], 3), -weightings.index(ck[0]), -ck[1]))
+        chosen.append((cw, k))
+        m = cross_validate(train, hog, CLASSES, methods=("knn_it_adaptive",), k=k, it_rules=rules,
+                           intensity_normalization=inorm, knn_class_weight=cw, test=cells.subset(te))
+        conf = conf + np.asarray(m["methods"]["knn_it_adaptive"]["confusion"])
+        print(f"[6] outer fold {len(chosen)}: chose {cw} votes, k = {k}", flush=True)
+    r = summarize(conf, CLASSES)
+    results["nested"] = {"chosen": chosen, "knn_it_adaptive": (r["average"], r["minimum"])}
+    return ["## 6. Nested check: the vote weighting and k chosen inside each outer fold", "",
+            "Per outer sol-range fold, section 2's rule applied to a 4-fold leave-sol-range-out CV of its "
+            "training cells; k-NN+IT (adaptive, the chosen rules) scored on the outer test cells, confusions "
+            "summed.", "",
+            "| outer fold | " + " | ".join(str(i + 1) for i in range(len(chosen))) + " |",
+            "|---|" + "---|" * len(chosen),
+            "| chosen | " + " | ".join(f"{cw}, k = {k}" for cw, k in chosen) + " |", "",
+            f"k-NN+IT adaptive on the outer folds: **{pct(r['average'])} ({pct(r['minimum'])})**.", ""]
 
 
 if __name__ == "__main__":
