@@ -3,9 +3,10 @@
 Each protocol's training cells train, fold by fold and with nothing from the
 test cells: the CNN exactly as ``scripts/cnn_variants.py`` trains its default
 variant (``cell``: at most 20 epochs, validation on whole held-out training
-sols, seed 0), the SVM (config defaults, rbf C = 1) on default HOG and on
-fused HOG + Textons (fitted on the training cells), and k-NN + adaptive IT on
-HOG; the probabilities (``predict_proba``, as ``asas eval``'s
+sols, seeds 0, 1 and 2: ``cnn`` is seed 0, ``cnn_seeds`` the mean of the
+three networks' softmax, a seed ensemble), the SVM (config defaults) on
+default HOG and on fused HOG + Textons (fitted on the training cells), and
+k-NN + adaptive IT on HOG (config defaults); the probabilities (``predict_proba``, as ``asas eval``'s
 ``method_probas`` gives them) of every test cell are cached, so the report
 needs no retraining. Ensembles are equal-weight averages of the members'
 probabilities, or majority votes (no weight is tuned), scored like every
@@ -58,16 +59,20 @@ from asas_torch.data.dataset import CellFolder  # noqa: E402
 CLASSES = cnn_variants.CLASSES
 PROTOCOLS = ("sol-range", "sol")
 DESCRIPTORS = {"hog": {"name": "hog"}, "hog_textons": {"name": "fused", "parts": ["hog", "textons"]}}
-LABELS = {"cnn": "CNN", "cnn_tta": "CNN TTA", "svm_hog": "SVM(hog)", "svm_hog_textons": "SVM(hog+textons)",
+#: Seeds of the CNN; ``cnn_seeds`` (``_tta``) is the mean of their softmax.
+CNN_SEEDS = (0, 1, 2)
+LABELS = {"cnn": "CNN", "cnn_tta": "CNN TTA", "cnn_seeds": "CNN x3 seeds", "cnn_seeds_tta": "CNN x3 seeds TTA", "svm_hog": "SVM(hog)", "svm_hog_textons": "SVM(hog+textons)",
           "knn_it_hog": "k-NN+IT(hog)"}
 #: Single methods, the equal-weight averages of probabilities ("mean") and
 #: majority votes of the members' argmax (ties to the larger mean
 #: probability; "vote": free of the members' probability scales).
 ROWS = [("mean", m) for m in [
-    ("cnn",), ("cnn_tta",), ("svm_hog",), ("svm_hog_textons",), ("knn_it_hog",),
+    ("cnn",), ("cnn_tta",), ("cnn_seeds",), ("cnn_seeds_tta",), ("svm_hog",), ("svm_hog_textons",), ("knn_it_hog",),
     ("svm_hog", "svm_hog_textons"), ("cnn", "svm_hog"), ("cnn", "svm_hog_textons"),
     ("cnn", "svm_hog", "svm_hog_textons"), ("cnn_tta", "svm_hog"), ("cnn_tta", "svm_hog_textons"),
-    ("cnn_tta", "svm_hog", "svm_hog_textons"), ("cnn", "svm_hog", "svm_hog_textons", "knn_it_hog")]] + [
+    ("cnn_tta", "svm_hog", "svm_hog_textons"), ("cnn", "svm_hog", "svm_hog_textons", "knn_it_hog"),
+    ("cnn_seeds", "svm_hog"), ("cnn_seeds_tta", "svm_hog"), ("cnn_seeds", "knn_it_hog"),
+    ("cnn_seeds_tta", "knn_it_hog"), ("cnn_seeds_tta", "svm_hog", "knn_it_hog")]] + [
     ("vote", ("cnn", "svm_hog", "svm_hog_textons")), ("vote", ("cnn_tta", "svm_hog", "svm_hog_textons")),
     ("vote", ("cnn", "svm_hog", "svm_hog_textons", "knn_it_hog"))]
 
@@ -132,15 +137,22 @@ def run_fold(train: LabelledCells, test: LabelledCells, out: Path, epochs: int |
             _save(out / f"knn_it_{name}.npz", *res["knn_it_adaptive"])
         _save(out / f"svm_{name}.npz", *res["svm"])
         print(f"  {name}: {time.perf_counter() - t0:.0f} s", flush=True)
-    if not (out / "cnn_tta.npz").exists():
+    for seed in CNN_SEEDS:
+        tag = "" if seed == 0 else f"_seed{seed}"
+        if (out / f"cnn_tta{tag}.npz").exists():
+            continue
         params = dict(cnn_variants.VARIANTS["cell"], **({"epochs": epochs} if epochs else {}))
-        clf, fit_s = cnn_variants._fit(train, params, seed=0)
+        clf, fit_s = cnn_variants._fit(train, params, seed=seed)
         info = {"fit_s": fit_s, "best_epoch": clf.best_epoch_, "epochs_run": clf.epochs_run_}
         for tta in (False, True):
             clf.tta = tta
             proba = clf.predict_proba(test.cells).detach()
-            _save(out / ("cnn_tta.npz" if tta else "cnn.npz"), proba.argmax(1), proba, info=json.dumps(info))
-        print(f"  cnn: fit {fit_s:.0f} s, best epoch {clf.best_epoch_} of {clf.epochs_run_}", flush=True)
+            _save(out / f"cnn{'_tta' if tta else ''}{tag}.npz", proba.argmax(1), proba, info=json.dumps(info))
+        print(f"  cnn seed {seed}: fit {fit_s:.0f} s, best epoch {clf.best_epoch_} of {clf.epochs_run_}", flush=True)
+    for tta in ("", "_tta"):  # the seeds' mean, a member of its own
+        seeds = [np.load(out / f"cnn{tta}{'' if s == 0 else f'_seed{s}'}.npz")["proba"] for s in CNN_SEEDS]
+        mean = np.mean(seeds, axis=0)
+        _save(out / f"cnn_seeds{tta}.npz", mean.argmax(1), mean)
 
 
 def score(fold_dirs) -> dict:
@@ -148,7 +160,7 @@ def score(fold_dirs) -> dict:
     missing in some fold are left out); a single method is scored by the
     argmax of its probabilities, like the ensembles, and its own ``predict``
     as ``<method> (own predict)`` (the SVM's one-vs-one vote: the number of
-    ``asas eval``; k-NN's unweighted majority)."""
+    ``asas eval``; the k-NN's vote, not its distance-weighted shares)."""
     out = {}
     for rule, row in ROWS:
         conf = np.zeros((len(CLASSES),) * 2, dtype=np.int64)
@@ -171,7 +183,8 @@ def score(fold_dirs) -> dict:
 #: Member sets of the oracle: the best weighted average with the weights
 #: chosen on the test cells themselves (an upper bound, not a method).
 ORACLE = [("cnn", "svm_hog"), ("cnn_tta", "svm_hog"), ("cnn_tta", "svm_hog_textons"),
-          ("cnn_tta", "svm_hog", "svm_hog_textons"), ("cnn_tta", "svm_hog", "svm_hog_textons", "knn_it_hog")]
+          ("cnn_tta", "svm_hog", "svm_hog_textons"), ("cnn_tta", "svm_hog", "svm_hog_textons", "knn_it_hog"),
+          ("cnn_seeds_tta", "svm_hog", "svm_hog_textons", "knn_it_hog")]
 
 
 def oracle(fold_dirs, members, steps: int = 10) -> dict | None:
@@ -245,19 +258,24 @@ def speed(cells: LabelledCells, n_cells: int = 512, repeats: int = 5) -> dict:
     return {"n_cells": n_cells, "repeats": repeats, "threads": torch.get_num_threads(), "cells_per_s": rates}
 
 
-#: Parts each member needs (the fused descriptor computes its own HOG).
-NEEDS = {"cnn": ["CNN"], "cnn_tta": ["CNN TTA"], "svm_hog": ["descriptor hog", "SVM on hog"],
-         "svm_hog_textons": ["descriptor hog_textons", "SVM on hog_textons"],
-         "knn_it_hog": ["descriptor hog", "k-NN on hog"]}
+#: Parts each member needs, and how many times (the fused descriptor
+#: computes its own HOG; the seed ensemble runs three networks).
+NEEDS = {"cnn": {"CNN": 1}, "cnn_tta": {"CNN TTA": 1}, "cnn_seeds": {"CNN": len(CNN_SEEDS)},
+         "cnn_seeds_tta": {"CNN TTA": len(CNN_SEEDS)}, "svm_hog": {"descriptor hog": 1, "SVM on hog": 1},
+         "svm_hog_textons": {"descriptor hog_textons": 1, "SVM on hog_textons": 1},
+         "knn_it_hog": {"descriptor hog": 1, "k-NN on hog": 1}}
 
 
 def _rate(members, rates: dict) -> float | None:
     """cells/s of a row: one over the summed seconds per cell of its parts
     (a descriptor two members share counted once)."""
-    keys = {v: None for m in members for v in NEEDS[m]}
-    if not rates or any(k not in rates for k in keys):
+    parts: dict = {}
+    for m in members:
+        for part, times in NEEDS[m].items():
+            parts[part] = max(parts.get(part, 0), times)
+    if not rates or any(k not in rates for k in parts):
         return None
-    return 1.0 / sum(1.0 / rates[k] for k in keys)
+    return 1.0 / sum(times / rates[k] for k, times in parts.items())
 
 
 def _pct(x) -> str:
@@ -301,7 +319,8 @@ def write_report(results: dict, protos: dict, rates: dict, oracles: dict, overla
              "Target of issue 12: per-class average accuracy >= 88 % with every class >= 80 % on the sol-range "
              "split. Members trained on each fold's training cells only: the CNN as `scripts/cnn_variants.py` "
              "trains its default variant (`input_norm=\"cell\"`, at most 20 epochs, validation on held-out "
-             f"training sols, seed 0, 1 torch thread), the SVM ({cfg.svm_kernel}, C = {cfg.svm_C:g}, the config "
+             f"training sols, 1 torch thread; `CNN` is seed 0, `CNN x3 seeds` the mean softmax of seeds "
+             f"{', '.join(map(str, CNN_SEEDS))}, a seed ensemble at three times the cost), the SVM ({cfg.svm_kernel}, C = {cfg.svm_C:g}, the config "
              "default) on default HOG and on fused HOG + Textons (dictionary and scaling fitted on the training "
              f"cells), k-NN + adaptive IT (k = {cfg.k}, {cfg.knn_class_weight} votes) on HOG. Ensembles `A + B` average the members' `predict_proba` with equal weights (no "
              "weight or temperature tuned on anything; the SVM's softmax of decision values is far less "
