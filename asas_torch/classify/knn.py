@@ -228,8 +228,9 @@ def _like_input(x: torch.Tensor, ref: Any) -> Any:
 class KNNClassifier(ClassifierMixin, BaseEstimator):
     """k-nearest-neighbour classifier (a scikit-learn estimator).
 
-    Euclidean distance, majority vote, ties broken by the nearer neighbours,
-    confidence = vote share. ``k = 1`` is the thesis's NN classifier.
+    Euclidean distance, majority vote (or votes weighted per class,
+    ``class_weight``), ties broken by the nearer neighbours, confidence =
+    vote share. ``k = 1`` is the thesis's NN classifier.
     ``__init__`` stores its arguments unchanged (``clone``, ``get_params``,
     ``GridSearchCV`` and ``cross_val_score`` work on it); they are checked
     in :meth:`fit`.
@@ -242,8 +243,9 @@ class KNNClassifier(ClassifierMixin, BaseEstimator):
             ``1 / (distance + eps)`` (``eps`` = 1e-3 of the query's k-th
             distance), the input of calibration
             (:mod:`asas_torch.classify.calibration`). ``predict`` is the
-            majority vote either way.
-        class_weight: None (every vote counts 1, the thesis's vote) or
+            vote (majority, or class-weighted) either way.
+        class_weight: None or ``"none"`` (every vote counts 1, the thesis's
+            vote) or
             ``"balanced"``: each vote weighted by ``n / (C * n_c)`` of its
             class in the library (:func:`class_vote_weights`), in
             :meth:`predict` and :meth:`predict_proba` alike; for libraries
