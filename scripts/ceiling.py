@@ -91,11 +91,8 @@ def descriptor_cost(module, cell_size: int = 50) -> dict:
     cell_bytes = cell_size * cell_size * F4
     out_bytes = module.out_dim * F4
     if module.name == "hog":
-        from asas_torch.descriptors.hog import hog_scale_sizes
-
-        sizes = hog_scale_sizes(cell_size, module.scales, module.resize)
-        moved = cell_bytes + sum(2 * m * cell_size * F4 for m in sizes if m != cell_size) + out_bytes
-        note = "input, the column pass written and read once, output (the row pass stays in cache)"
+        moved = cell_bytes + out_bytes
+        note = "input and output (the resize's two banded passes stay in cache)"
     else:
         # the responses as run: every filter's output written once and read once
         n_out = module.mr8.kernels.shape[0] if module.name == "textons" else module.out_dim

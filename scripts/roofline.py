@@ -110,8 +110,8 @@ def stage_costs(rates: dict) -> list[dict]:
                  "bytes": 2 * cell_bytes, "cells_per_s": r["per_s"] * r["cells_per_item"],
                  "bytes_note": "each cell read once and written once"})
     for name, what in (
-        ("hog", f"HOG: {len(rates['hog']['module'].scales)} scales (column GEMM; banded row pass, gradients, "
-                "binning, mirror symmetry in the fused kernel)"),
+        ("hog", f"HOG: {len(rates['hog']['module'].scales)} scales (banded row and column passes of the resize, "
+                "gradients, binning, mirror symmetry in the fused kernel)"),
         ("gist", f"GIST: {rates['gist']['module'].out_dim} Gabor filters (separable GEMMs), mean magnitudes "
                  "(fused kernel)"),
         ("textons", "MR8 by FFT over the mirror period, maxima over orientations, nearest texton, histogram "
@@ -225,9 +225,9 @@ def report(rows, peak, bw, e2e, env) -> str:
         "",
         "## Where the rest of the time goes",
         "",
-        "- **HOG**: the column pass of the resize is one GEMM over the stacked column matrices (a 50-row product, "
-        "far below the 2048x2048 peak: packing and edge handling dominate); the row pass runs inside the fused "
-        "kernel, per cell and banded (each row's few non-zero weights) while the cell is in cache, followed by the "
+        "- **HOG**: both passes of the resize run inside the fused kernel, per cell and banded (each row's few "
+        "non-zero weights: the rows of the cell, then the columns as the rows of that result transposed; no GEMM, "
+        "which as a 50-deep product ran at a third of the GEMM peak) while the cell is in cache, followed by the "
         "gradients, the folded binning, constant-cell zeroing, rotation invariance and mirror symmetry (the input's "
         "NaN check rides on the output: a non-finite pixel always makes its cell's descriptor non-finite). The "
         "kernel's passes are "

@@ -207,44 +207,59 @@ class TestHOGKernel:
         with pytest.raises(ValueError, match="ri='both'"):
             hog_finish(h, -1, "both")
 
-    @pytest.mark.parametrize("size, scales", [(50, (1, 2, 4, 6)), (33, (2, 4)), (20, (0.5, 1, 1.5, 2))])
-    def test_banded_rows_equal_the_row_products(self, size, scales):
-        # The row pass done in the kernel (banded) against the full-matrix row
-        # products, then the same binning: equal to rounding.
-        from asas_torch.descriptors.hog import _resize_plan
-        from asas_torch.kernels import banded_rows_apply, hog_histograms, hog_histograms_banded
+    @pytest.mark.parametrize("size, scales", [(50, (1, 2, 4)), (50, (1, 2, 4, 6)), (33, (2, 4)), (20, (0.5, 1, 1.5, 2))])
+    def test_separable_resize_equals_the_matrix_products(self, size, scales):
+        # Both passes of the resize done in the kernel (banded) against the
+        # full matrix products R x C^T, then the same binning: equal to
+        # rounding; upscaled (0.5) and non-resized scales included.
+        from asas_torch.descriptors.hog import _column_matrices, _resize_plan
+        from asas_torch.kernels import banded_rows_apply, hog_histograms, hog_histograms_separable
 
         plan = _resize_plan(size, size, tuple(float(v) for v in scales), "1/sigma")
         for dtype, tol in ((torch.float64, 1e-12), (torch.float32, 2e-6)):
             x = torch.from_numpy(textured_cells(40, size=size, seed=13)).to(dtype)
             rows = [torch.from_numpy(r).to(dtype) for r in plan.rows.values()]
-            t = torch.matmul(x, torch.from_numpy(plan.cols).to(dtype))
-            assert banded_rows_apply(rows)
-            smalls, k, start = [], 0, 0
+            cols = _column_matrices(torch.from_numpy(plan.cols).to(dtype), plan.widths)
+            assert banded_rows_apply(rows) and banded_rows_apply(cols)
+            smalls, k = [], 0
             for same in plan.identity:
-                smalls.append(x if same else torch.matmul(rows[k], t[:, :, start : start + plan.widths[k]]))
-                if not same:
-                    start, k = start + plan.widths[k], k + 1
+                smalls.append(x if same else rows[k] @ x @ cols[k].T)
+                k += not same
             f = [1.0 / (s.shape[1] * s.shape[2]) for s in smalls]
-            got = hog_histograms_banded(x, t, rows, plan.widths, plan.identity, 8, f)
+            got = hog_histograms_separable(x, rows, cols, plan.identity, 8, f)
             want = hog_histograms(smalls, 8, f)
             assert got.dtype == dtype and got.shape == (40, len(scales), 8)
             assert rel_err(got.numpy(), want.numpy()) < tol
         threads = torch.get_num_threads()
         try:  # the serial kernel (one thread) gives the parallel one's numbers
             torch.set_num_threads(1)
-            one = hog_histograms_banded(x, t, rows, plan.widths, plan.identity, 8, f)
+            one = hog_histograms_separable(x, rows, cols, plan.identity, 8, f)
         finally:
             torch.set_num_threads(threads)
         assert torch.equal(one, got)
 
-    def test_banded_rows_need_four_rows(self):
-        from asas_torch.kernels import banded_rows_apply, hog_histograms_banded
+    def test_non_square_cells(self):
+        # Rows and columns have their own bands: a 50 x 30 cell against the
+        # matrix products.
+        from asas_torch.descriptors.hog import _column_matrices, _resize_plan
+        from asas_torch.kernels import hog_histograms, hog_histograms_separable
+
+        plan = _resize_plan(50, 30, (1.0, 2.0, 4.0), "1/sigma")
+        x = torch.rand(16, 50, 30, dtype=torch.float64, generator=torch.Generator().manual_seed(2))
+        rows = [torch.from_numpy(r) for r in plan.rows.values()]
+        cols = _column_matrices(torch.from_numpy(plan.cols), plan.widths)
+        smalls = [x] + [rows[k] @ x @ cols[k].T for k in range(2)]
+        f = [1.0] * 3
+        want = hog_histograms(smalls, 8, f)
+        assert rel_err(hog_histograms_separable(x, rows, cols, plan.identity, 8, f).numpy(), want.numpy()) < 1e-12
+
+    def test_bands_need_four_rows(self):
+        from asas_torch.kernels import banded_rows_apply, hog_histograms_separable
 
         assert not banded_rows_apply([torch.rand(6, 3)])
         with pytest.raises(ValueError, match="longer than the cells"):
-            hog_histograms_banded(torch.rand(2, 3, 3), torch.rand(2, 3, 6), [torch.rand(6, 3)], [6], (True, False),
-                                  8, [1.0, 1.0])
+            hog_histograms_separable(torch.rand(2, 3, 3), [torch.rand(6, 3)], [torch.rand(6, 3)], (True, False),
+                                     8, [1.0, 1.0])
         # Such cells take the row products instead, with the torch ops' numbers.
         import importlib
 

@@ -58,10 +58,12 @@ def implemented_ops(descriptor, cell_size: int = 50) -> int:
 
         sizes = hog_scale_sizes(n, descriptor.scales, descriptor.resize)
         resized = [m for m in sizes if m != n]  # a scale at the cell's own size is not resized
-        # The column pass is one GEMM over the stacked column matrices; the
-        # row pass (CPU kernel) multiplies only each row's non-zero band.
-        columns = 2 * n * n * sum(resized)
-        rows = sum(2 * m * int(np.count_nonzero(resize_matrix(n, m))) for m in resized)
+        # Both passes of the resize (CPU kernel) multiply only each row's
+        # non-zero band: the rows of the cell (m x n outputs), then the
+        # columns of that (m x m outputs).
+        nonzero = {m: int(np.count_nonzero(resize_matrix(n, m))) for m in resized}
+        rows = sum(2 * n * nonzero[m] for m in resized)
+        columns = sum(2 * m * nonzero[m] for m in resized)
         grads = sum(12 * m * m for m in sizes)  # 2 differences, magnitude, binning
         return int(columns + rows + grads)
     if name == "gist":

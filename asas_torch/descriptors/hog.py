@@ -44,8 +44,10 @@ def hog_min_size(scales, resize: str = "1/sigma") -> int:
     return max(3, max(int(math.ceil(3.0 / _factor(s, resize) - 1e-9)) for s in scales))
 
 
-#: Cells per internal block: larger blocks spill the caches and make the
-#: allocator map fresh pages on every call (measured 25% slower at 2,048).
+#: Cells per internal block of the torch path (GEMMs): larger blocks spill
+#: the caches and make the allocator map fresh pages on every call (measured
+#: 25% slower at 2,048). The fused CPU resize keeps no intermediates and
+#: takes the batch in one call.
 _SUB_BATCH = 512
 
 
@@ -80,6 +82,26 @@ def _on(t: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     return t.to(device=x.device, dtype=x.dtype)
 
 
+def _column_matrices(cols_all: torch.Tensor, widths) -> list:
+    """The ``(m_w, w)`` column matrix of each resized scale, from their
+    stacked ``(w, >= sum m_w)`` form (views)."""
+    out, start = [], 0
+    for m in widths:
+        out.append(cols_all[:, start : start + m].T)
+        start += m
+    return out
+
+
+def _fused_resize(x, rows, cols_all, widths) -> bool:
+    """Whether the CPU kernel does the resize (:func:`~asas_torch.kernels.hog_histograms_separable`):
+    ``x`` takes the fused kernels and every row and column matrix is banded."""
+    if not fused_cpu(x):
+        return False
+    from asas_torch.kernels import banded_rows_apply
+
+    return banded_rows_apply(rows) and banded_rows_apply(_column_matrices(cols_all, widths))
+
+
 def _hog_block(x, rows, cols_all, widths, identity, n_orientations, magnitude):
     """``(b, h, w)`` cells -> ``(b, S, n_orientations)`` histograms; ``rows``
     (``(m_h, h)`` per resized scale) and ``cols_all`` (``(w, sum m_w)``, the
@@ -94,18 +116,18 @@ def _hog_block(x, rows, cols_all, widths, identity, n_orientations, magnitude):
     # resize keeps it), which costs a pass over the block.
     if not any(identity):
         x = x - x[:, :1, :1]
-    t = torch.matmul(x, cols_all) if widths else x[:, :, :0]  # (b, h, sum of widths)
     sizes = iter([r.shape[0] * m for r, m in zip(rows, widths)])
     factors = [1.0 / (x.shape[1] * x.shape[2] if same else next(sizes)) if magnitude == "mean" else 1.0
                for same in identity]
-    if fused_cpu(x):
-        from asas_torch.kernels import banded_rows_apply, hog_histograms, hog_histograms_banded
+    if _fused_resize(x, rows, cols_all, widths):
+        from asas_torch.kernels import hog_histograms_separable
 
-        if banded_rows_apply(rows):
-            # The row passes in the kernel, per cell and banded, while the
-            # cell is in cache (1.6-1.8 against 2.3-2.4 us per cell for the
-            # three batched GEMMs, and the small images never go to memory).
-            return hog_histograms_banded(x, t, rows, widths, identity, n_orientations, factors)
+        # Both passes of the resize in the kernel, per cell and banded, while
+        # the cell is in cache: no GEMM, and no resized image goes through
+        # memory (docs/descriptors.md, "Measured").
+        return hog_histograms_separable(x, rows, _column_matrices(cols_all, widths), identity, n_orientations,
+                                        factors)
+    t = torch.matmul(x, cols_all) if widths else x[:, :, :0]  # (b, h, sum of widths)
     smalls = []
     k = start = 0
     for same in identity:
@@ -116,6 +138,8 @@ def _hog_block(x, rows, cols_all, widths, identity, n_orientations, magnitude):
             start += widths[k]
             k += 1
     if fused_cpu(x):
+        from asas_torch.kernels import hog_histograms
+
         return hog_histograms(smalls, n_orientations, factors)  # every scale in one call
     return torch.stack([_orientation_hist_torch(s, n_orientations) * f for s, f in zip(smalls, factors)], 1)
 
@@ -135,8 +159,11 @@ def _hog_descriptors(cells, rows, cols, plan, n_orientations, magnitude, ri, mir
         # the results matched the unpadded ones bit for bit. float64 stays
         # unpadded: there the GEMM's summation order changed the last bit.
         cols = F.pad(cols, (0, -cols.shape[1] % 8))
-    # On the CPU, sub-batches keep the intermediates in cache.
-    step = _SUB_BATCH if x.device.type == "cpu" else x.shape[0]
+    # On the CPU, the torch path's sub-batches keep its intermediates in
+    # cache; the fused resize keeps none, so it takes the batch in one call
+    # (one parallel region, not one per sub-batch).
+    whole = x.device.type != "cpu" or _fused_resize(x, rows, cols, plan.widths)
+    step = x.shape[0] if whole else _SUB_BATCH
     hist = torch.cat([_hog_block(x[i : i + step], rows, cols, plan.widths, plan.identity, n_orientations, magnitude)
                       for i in range(0, x.shape[0], step)])
     # Constant cells (see _hog_block) are zeroed, then the bins rolled.

@@ -9,8 +9,8 @@ takes them: on the CPU and not tracked by autograd; everything else takes
 the torch ops, which stay the definition (any device, differentiable), and
 the tests check the kernels against them (docs/descriptors.md).
 
-- :func:`hog_histograms`: HOG gradients, magnitudes and binning (:func:`hog_histograms_banded`:
-  with the resize's row pass); :func:`hog_finish`: constant cells and rotational invariance.
+- :func:`hog_histograms`: HOG gradients, magnitudes and binning (:func:`hog_histograms_separable`:
+  with both passes of the resize, banded); :func:`hog_finish`: constant cells and rotational invariance.
 - :func:`gabor_mean_magnitudes`: GIST's recombination of separable Gabor responses.
 - :func:`mr8_texton_histograms`: MR8 maxima, nearest texton and counts (:func:`mr8_mirror_histograms`:
   the same from transforms over the cell's mirror period, each read at four mirrored positions).
@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import torch
 
-__all__ = ["fused_cpu", "hog_histograms", "hog_histograms_banded", "banded_rows_apply", "hog_finish",
+__all__ = ["fused_cpu", "hog_histograms", "hog_histograms_separable", "banded_rows_apply", "hog_finish",
            "gabor_mean_magnitudes", "mr8_texton_histograms", "mr8_mirror_histograms", "smallest_k_update"]
 
 
@@ -34,7 +34,7 @@ def fused_cpu(t: torch.Tensor) -> bool:
 #: Kernel -> the module that holds it, imported on first use (PEP 562).
 _HOMES = {
     "hog_histograms": "hog",
-    "hog_histograms_banded": "hog",
+    "hog_histograms_separable": "hog",
     "banded_rows_apply": "hog",
     "hog_finish": "hog",
     "gabor_mean_magnitudes": "gabor",

@@ -36,12 +36,16 @@ input's dtype and combined in float64.
 Borders are replicated (one-sided differences on the edge rows and columns),
 exactly as :func:`asas_torch.descriptors.hog._gradients`.
 
-:func:`hog_histograms_banded` also does the row pass of HOG's resize, per
-cell while it is in cache: the antialiased resize matrices have a few
-non-zero weights per row (6, 14 and 24 of 50 for the 25, 12 and 8 px
-scales), so the pass is banded, from the column pass that torch's GEMM
-leaves (1.6-1.8 us per cell against 2.3-2.4 for the batched row GEMMs),
-and the small images never go to memory.
+:func:`hog_histograms_separable` also does HOG's resize, per cell while
+it is in cache: the antialiased resize matrices have a few non-zero weights
+per row (6, 14 and 24 of 50 for the 25, 12 and 8 px scales), so both
+passes are banded row passes (the rows of the cell, then the columns, as
+the rows of that result transposed, transposed back for the binning). That
+is 27,000 multiply-adds per 50x50 cell at sigmas 1, 2, 4 against the
+100,000 of the column GEMM plus the banded row pass it replaced, and no
+resized image goes through memory: 236,000-244,000 against
+149,000-199,000 HOG cells/s (2 threads, 20,480 cells, one process per
+variant, alternated; docs/descriptors.md, "Issue 15's targets").
 """
 
 from __future__ import annotations
@@ -55,7 +59,7 @@ import torch
 
 from ._common import OPTS, run
 
-__all__ = ["hog_histograms", "hog_histograms_banded", "banded_rows_apply", "hog_finish", "RI_CODES"]
+__all__ = ["hog_histograms", "hog_histograms_separable", "banded_rows_apply", "hog_finish", "RI_CODES"]
 
 #: ``ri`` of :func:`hog_finish`, as in :func:`asas_torch.descriptors.rotate_invariant`.
 RI_CODES = {"none": 0, "local": 1, "global": 2}
@@ -196,34 +200,53 @@ def _rows_banded(t, tw, start, mw, mh, starts, first, weights, offset, taps, v):
 
 
 @numba.njit(**OPTS)
-def _banded_cell(x, t, w, tw, plan, starts, weights, cb, sb, v, dxs, dys, ups, bqs, dst, scales):  # pragma: no cover
-    # plan[s] = (resized, column start, m_w, m_h, offset in starts, taps,
-    # offset in weights); a scale that is not resized is the cell itself.
-    for s in range(plan.shape[0]):
-        if plan[s, 0]:
-            mw, mh = plan[s, 2], plan[s, 3]
-            _rows_banded(t, tw, plan[s, 1], mw, mh, starts, plan[s, 4], weights, plan[s, 6], plan[s, 5], v)
-            _cell_hist(v, mh * mw, mw, cb, sb, dxs, dys, ups, bqs, dst[s], scales[s])
-        else:
-            _cell_hist(x, x.shape[0], w, cb, sb, dxs, dys, ups, bqs, dst[s], scales[s])
+def _transpose(src, rows, cols, dst):  # pragma: no cover - compiled
+    # dst (cols x rows) = src (rows x cols) transposed, both flat.
+    urows, ucols = np.uint64(rows), np.uint64(cols)
+    for r in range(np.uint64(0), urows):
+        for c in range(np.uint64(0), ucols):
+            dst[c * urows + r] = src[r * ucols + c]
 
 
 @numba.njit(**OPTS)
-def _banded_serial(xs, ts, w, tw, plan, starts, weights, cb, sb, scales, size, out):  # pragma: no cover - compiled
+def _separable_cell(x, w, plan, starts, weights, cb, sb, u, ut, v, vt, dxs, dys, ups, bqs, dst, scales):  # pragma: no cover
+    # plan[s] = (resized, m_h, m_w, row band: offset in starts, taps, offset
+    # in weights, column band: the same three); a scale that is not resized
+    # is the cell itself. Both passes of the resize are banded row passes:
+    # the rows of x (u = R x, m_h x w), then, on u transposed (w x m_h), the
+    # columns (vt = C u^T, m_w x m_h), transposed back for the binning, so
+    # the pixels are binned in the same order as the cell's own scale.
+    h = x.shape[0] // w
+    for s in range(plan.shape[0]):
+        if plan[s, 0]:
+            mh, mw = plan[s, 1], plan[s, 2]
+            _rows_banded(x, w, 0, w, mh, starts, plan[s, 3], weights, plan[s, 5], plan[s, 4], u)
+            _transpose(u, mh, w, ut)
+            _rows_banded(ut, mh, 0, mh, mw, starts, plan[s, 6], weights, plan[s, 8], plan[s, 7], vt)
+            _transpose(vt, mw, mh, v)
+            _cell_hist(v, mh * mw, mw, cb, sb, dxs, dys, ups, bqs, dst[s], scales[s])
+        else:
+            _cell_hist(x, h * w, w, cb, sb, dxs, dys, ups, bqs, dst[s], scales[s])
+
+
+@numba.njit(**OPTS)
+def _separable_serial(xs, w, plan, starts, weights, cb, sb, scales, size, out):  # pragma: no cover - compiled
     dt = xs.dtype
-    v, dxs, dys = np.empty(size, dt), np.empty(size, dt), np.empty(size, dt)
+    u, ut, v, vt = np.empty(size, dt), np.empty(size, dt), np.empty(size, dt), np.empty(size, dt)
+    dxs, dys = np.empty(size, dt), np.empty(size, dt)
     ups, bqs = np.empty(cb.shape[0], dt), np.empty(cb.shape[0], dt)
     for i in range(out.shape[0]):
-        _banded_cell(xs[i], ts[i], w, tw, plan, starts, weights, cb, sb, v, dxs, dys, ups, bqs, out[i], scales)
+        _separable_cell(xs[i], w, plan, starts, weights, cb, sb, u, ut, v, vt, dxs, dys, ups, bqs, out[i], scales)
 
 
 @numba.njit(parallel=True, **OPTS)
-def _banded_parallel(xs, ts, w, tw, plan, starts, weights, cb, sb, scales, size, out):  # pragma: no cover - compiled
+def _separable_parallel(xs, w, plan, starts, weights, cb, sb, scales, size, out):  # pragma: no cover - compiled
     dt = xs.dtype
     for i in numba.prange(out.shape[0]):
-        v, dxs, dys = np.empty(size, dt), np.empty(size, dt), np.empty(size, dt)
+        u, ut, v, vt = np.empty(size, dt), np.empty(size, dt), np.empty(size, dt), np.empty(size, dt)
+        dxs, dys = np.empty(size, dt), np.empty(size, dt)
         ups, bqs = np.empty(cb.shape[0], dt), np.empty(cb.shape[0], dt)
-        _banded_cell(xs[i], ts[i], w, tw, plan, starts, weights, cb, sb, v, dxs, dys, ups, bqs, out[i], scales)
+        _separable_cell(xs[i], w, plan, starts, weights, cb, sb, u, ut, v, vt, dxs, dys, ups, bqs, out[i], scales)
 
 
 @lru_cache(maxsize=64)
@@ -251,8 +274,9 @@ def _row_bands(key):
 
 
 def banded_rows_apply(rows) -> bool:
-    """Whether :func:`hog_histograms_banded` takes these row matrices (each
-    row's non-zero band fits the input: cells of at least four rows)."""
+    """Whether :func:`hog_histograms_separable` takes these resize matrices
+    as bands (each row's non-zero band fits the input: cells of at least
+    four rows, or columns, for the column matrices)."""
     return _row_bands(_key(rows)) is not None
 
 
@@ -261,64 +285,58 @@ def _key(rows):
     return tuple((a.shape, a.dtype.str, a.tobytes()) for a in arrays)
 
 
-def hog_histograms_banded(cells, columns, rows, widths, identity, n_orientations: int, scales) -> torch.Tensor:
-    """Orientation histograms of every HOG scale, with the row pass of the
-    resize done here per cell, banded (a row's few non-zero weights), while
-    the cell is in cache, and the column pass given.
+def hog_histograms_separable(cells, rows, cols, identity, n_orientations: int, scales) -> torch.Tensor:
+    """Orientation histograms of every HOG scale with the whole resize done
+    here, per cell while it is in cache: the row pass and the column pass
+    are both banded (a row of a resize matrix has a few non-zero weights),
+    so no GEMM and no intermediate image goes through memory.
 
     Args:
-        cells: ``(B, h, w)`` CPU cells (the scales that are not resized).
-        columns: ``(B, h, W)``: ``cells @ C`` for the column matrices of the
-            resized scales side by side, in order (``W`` at least the sum
-            of ``widths``).
-        rows: the ``(m_h, h)`` row matrix of each resized scale, in order
-            (:func:`banded_rows_apply` must hold).
-        widths: the width ``m_w`` of each resized scale.
+        cells: ``(B, h, w)`` CPU cells.
+        rows, cols: the ``(m_h, h)`` row and ``(m_w, w)`` column matrix of
+            each resized scale, in order (:func:`banded_rows_apply` must hold
+            for both lists).
         identity: per scale, whether it is the cell itself (not resized).
         n_orientations, scales: as :func:`hog_histograms`.
 
     Returns:
         ``(B, S, K)``: :func:`hog_histograms` of the cells and of the images
-        ``rows[k] @ columns[:, :, block k]``, to rounding (each sum runs over
-        the band, not over every input row).
+        ``rows[k] @ cells @ cols[k].T``, to rounding.
     """
-    bands = _row_bands(_key(rows))
-    if bands is None:
-        raise ValueError("hog_histograms_banded: a row band is longer than the cells (under four rows)")
+    rb, cbands = _row_bands(_key(rows)), _row_bands(_key(cols))
+    if rb is None or cbands is None:
+        raise ValueError("hog_histograms_separable: a band is longer than the cells (under four rows or columns)")
     x = np.ascontiguousarray(cells.detach().numpy())
-    t = np.ascontiguousarray(columns.detach().numpy())
-    if t.dtype != x.dtype or t.shape[:2] != x.shape[:2]:
-        raise ValueError(f"hog_histograms_banded: columns must match the cells' dtype, batch and rows, got "
-                         f"{t.dtype} {t.shape} for {x.dtype} {x.shape}")
-    if x.shape[1] < 2 or x.shape[2] < 2 or sum(widths) > t.shape[2] or len(bands) != len(widths):
-        raise ValueError(f"hog_histograms_banded: cells {x.shape[1:]} (at least 2x2), {t.shape[2]} columns for "
-                         f"widths {list(widths)}, {len(bands)} row matrices")
+    if x.shape[1] < 2 or x.shape[2] < 2 or len(rb) != len(cbands) or len(rb) != sum(not i for i in identity):
+        raise ValueError(f"hog_histograms_separable: cells {x.shape[1:]} (at least 2x2), {len(rb)} row and "
+                         f"{len(cbands)} column matrices for {sum(not i for i in identity)} resized scales")
     plan, starts, weights = [], [], []
-    k = col = n_rows = n_weights = 0
+    k = n_starts = n_weights = 0
+    size = x.shape[1] * x.shape[2]
     for same in identity:
         if same:
-            plan.append((0, 0, 0, 0, 0, 0, 0))
+            plan.append((0,) * 9)
             continue
-        st, wt, taps = bands[k]
-        if wt.shape[0] < 2 or widths[k] < 2:
-            raise ValueError(f"hog_histograms_banded: resized images must be at least 2x2, got "
-                             f"{wt.shape[0]}x{widths[k]}")
-        plan.append((1, col, widths[k], wt.shape[0], n_rows, taps, n_weights))
-        starts.append(st)
-        weights.append(wt.ravel())
-        col += widths[k]
-        n_rows += wt.shape[0]
-        n_weights += wt.size
+        entry = [1, rb[k][1].shape[0], cbands[k][1].shape[0]]
+        if entry[1] < 2 or entry[2] < 2:
+            raise ValueError(f"hog_histograms_separable: resized images must be at least 2x2, got "
+                             f"{entry[1]}x{entry[2]}")
+        for st, wt, taps in (rb[k], cbands[k]):
+            entry += [n_starts, taps, n_weights]
+            starts.append(st)
+            weights.append(wt.ravel())
+            n_starts += st.shape[0]
+            n_weights += wt.size
+        plan.append(tuple(entry))
+        size = max(size, entry[1] * x.shape[2], entry[1] * entry[2])
         k += 1
     dtype = x.dtype
     starts = np.concatenate(starts) if starts else np.zeros(1, np.int64)
     weights = np.concatenate(weights).astype(dtype) if weights else np.zeros(1, dtype)
     cb, sb = _edges(n_orientations, dtype.str)
     out = np.empty((x.shape[0], len(identity), n_orientations), dtype)
-    size = max([x.shape[1] * x.shape[2]] + [p[2] * p[3] for p in plan])
-    run(_banded_serial, _banded_parallel, out.shape[0], x.reshape(x.shape[0], -1), t.reshape(t.shape[0], -1),
-        x.shape[2], t.shape[2], np.asarray(plan, np.int64), starts, weights, cb, sb,
-        np.asarray(scales, np.float64), size, out)
+    run(_separable_serial, _separable_parallel, out.shape[0], x.reshape(x.shape[0], -1), x.shape[2],
+        np.asarray(plan, np.int64), starts, weights, cb, sb, np.asarray(scales, np.float64), size, out)
     return torch.from_numpy(out)
 
 
