@@ -40,7 +40,8 @@ exactly as :func:`asas_torch.descriptors.hog._gradients`.
 it is in cache: the antialiased resize matrices have a few non-zero weights
 per row (6, 14 and 24 of 50 for the 25, 12 and 8 px scales), so both
 passes are banded row passes (the rows of the cell, then the columns, as
-the rows of that result transposed, transposed back for the binning). That
+the rows of that result transposed; the result, the resized image
+transposed, is binned with its two differences swapped). That
 is 27,000 multiply-adds per 50x50 cell at sigmas 1, 2, 4 against the
 100,000 of the column GEMM plus the banded row pass it replaced, and no
 resized image goes through memory: 236,000-244,000 against
@@ -66,10 +67,13 @@ RI_CODES = {"none": 0, "local": 1, "global": 2}
 
 
 @numba.njit(**OPTS)
-def _cell_hist(f, npx, n, cb, sb, dxs, dys, ups, bqs, dst, scale):  # pragma: no cover - compiled
+def _cell_hist(f, npx, n, cb, sb, dxs, dys, ups, bqs, dst, scale, transposed):  # pragma: no cover - compiled
     # One image, flat: f[:npx] with rows of n -> dst[:K] = its K bins times
     # ``scale``. dxs, dys: flat scratch of at least npx; ups, bqs: of the
-    # padded edge count (cb).
+    # padded edge count (cb). ``transposed``: f holds the image transposed;
+    # its differences along a row are the image's vertical ones and the
+    # other way round, so the two are swapped before the binning (every
+    # pixel gets the same dx, dy as in the image itself).
     # The differences index with unsigned integers: Numba tests a signed
     # index that may be negative (``j - n``) for wrap-around on every access,
     # which kept this pass scalar and three times slower, and the shifted
@@ -90,6 +94,8 @@ def _cell_hist(f, npx, n, cb, sb, dxs, dys, ups, bqs, dst, scale):  # pragma: no
         e = r * n
         dxs[e] = f[e + 1] - f[e]
         dxs[e + n - 1] = f[e + n - 1] - f[e + n - 2]
+    if transposed:
+        dxs, dys = dys, dxs
     # The edges at or below 90 deg, four per pass over the pixels, on the
     # orientation folded into [0, 90] (|dx|, |dy|); the pixels whose
     # orientation lies in (90, 180) (dx dy < 0) are summed apart, in ``b*``,
@@ -154,7 +160,7 @@ def _hog_serial(imgs, widths, cb, sb, scales, out):  # pragma: no cover - compil
     bqs = np.empty(cb.shape[0], imgs[0].dtype)
     for i in range(out.shape[0]):
         for s in range(len(imgs)):
-            _cell_hist(imgs[s][i], imgs[s].shape[1], widths[s], cb, sb, dxs, dys, ups, bqs, out[i, s], scales[s])
+            _cell_hist(imgs[s][i], imgs[s].shape[1], widths[s], cb, sb, dxs, dys, ups, bqs, out[i, s], scales[s], False)
 
 
 @numba.njit(parallel=True, **OPTS)
@@ -168,7 +174,7 @@ def _hog_parallel(imgs, widths, cb, sb, scales, out):  # pragma: no cover - comp
         ups = np.empty(cb.shape[0], imgs[0].dtype)
         bqs = np.empty(cb.shape[0], imgs[0].dtype)
         for s in range(len(imgs)):
-            _cell_hist(imgs[s][i], imgs[s].shape[1], widths[s], cb, sb, dxs, dys, ups, bqs, out[i, s], scales[s])
+            _cell_hist(imgs[s][i], imgs[s].shape[1], widths[s], cb, sb, dxs, dys, ups, bqs, out[i, s], scales[s], False)
 
 
 @numba.njit(**OPTS)
@@ -209,13 +215,13 @@ def _transpose(src, rows, cols, dst):  # pragma: no cover - compiled
 
 
 @numba.njit(**OPTS)
-def _separable_cell(x, w, plan, starts, weights, cb, sb, u, ut, v, vt, dxs, dys, ups, bqs, dst, scales):  # pragma: no cover
+def _separable_cell(x, w, plan, starts, weights, cb, sb, u, ut, vt, dxs, dys, ups, bqs, dst, scales):  # pragma: no cover
     # plan[s] = (resized, m_h, m_w, row band: offset in starts, taps, offset
     # in weights, column band: the same three); a scale that is not resized
     # is the cell itself. Both passes of the resize are banded row passes:
     # the rows of x (u = R x, m_h x w), then, on u transposed (w x m_h), the
-    # columns (vt = C u^T, m_w x m_h), transposed back for the binning, so
-    # the pixels are binned in the same order as the cell's own scale.
+    # columns (vt = C u^T, m_w x m_h), binned as the transposed image it is
+    # (_cell_hist's ``transposed``).
     h = x.shape[0] // w
     for s in range(plan.shape[0]):
         if plan[s, 0]:
@@ -223,30 +229,29 @@ def _separable_cell(x, w, plan, starts, weights, cb, sb, u, ut, v, vt, dxs, dys,
             _rows_banded(x, w, 0, w, mh, starts, plan[s, 3], weights, plan[s, 5], plan[s, 4], u)
             _transpose(u, mh, w, ut)
             _rows_banded(ut, mh, 0, mh, mw, starts, plan[s, 6], weights, plan[s, 8], plan[s, 7], vt)
-            _transpose(vt, mw, mh, v)
-            _cell_hist(v, mh * mw, mw, cb, sb, dxs, dys, ups, bqs, dst[s], scales[s])
+            _cell_hist(vt, mh * mw, mh, cb, sb, dxs, dys, ups, bqs, dst[s], scales[s], True)
         else:
-            _cell_hist(x, h * w, w, cb, sb, dxs, dys, ups, bqs, dst[s], scales[s])
+            _cell_hist(x, h * w, w, cb, sb, dxs, dys, ups, bqs, dst[s], scales[s], False)
 
 
 @numba.njit(**OPTS)
 def _separable_serial(xs, w, plan, starts, weights, cb, sb, scales, size, out):  # pragma: no cover - compiled
     dt = xs.dtype
-    u, ut, v, vt = np.empty(size, dt), np.empty(size, dt), np.empty(size, dt), np.empty(size, dt)
+    u, ut, vt = np.empty(size, dt), np.empty(size, dt), np.empty(size, dt)
     dxs, dys = np.empty(size, dt), np.empty(size, dt)
     ups, bqs = np.empty(cb.shape[0], dt), np.empty(cb.shape[0], dt)
     for i in range(out.shape[0]):
-        _separable_cell(xs[i], w, plan, starts, weights, cb, sb, u, ut, v, vt, dxs, dys, ups, bqs, out[i], scales)
+        _separable_cell(xs[i], w, plan, starts, weights, cb, sb, u, ut, vt, dxs, dys, ups, bqs, out[i], scales)
 
 
 @numba.njit(parallel=True, **OPTS)
 def _separable_parallel(xs, w, plan, starts, weights, cb, sb, scales, size, out):  # pragma: no cover - compiled
     dt = xs.dtype
     for i in numba.prange(out.shape[0]):
-        u, ut, v, vt = np.empty(size, dt), np.empty(size, dt), np.empty(size, dt), np.empty(size, dt)
+        u, ut, vt = np.empty(size, dt), np.empty(size, dt), np.empty(size, dt)
         dxs, dys = np.empty(size, dt), np.empty(size, dt)
         ups, bqs = np.empty(cb.shape[0], dt), np.empty(cb.shape[0], dt)
-        _separable_cell(xs[i], w, plan, starts, weights, cb, sb, u, ut, v, vt, dxs, dys, ups, bqs, out[i], scales)
+        _separable_cell(xs[i], w, plan, starts, weights, cb, sb, u, ut, vt, dxs, dys, ups, bqs, out[i], scales)
 
 
 @lru_cache(maxsize=64)
