@@ -12,7 +12,7 @@ from typing import Any, Sequence
 
 import torch
 
-from .knn import KNNClassifier, class_vote_weights, loo_neighbors, vote
+from .knn import KNNClassifier, check_class_weight, class_vote_weights, loo_neighbors, vote
 from .library import TerrainLibrary
 from .svm import SVMClassifier
 from .thresholding import IntensityThresholder, relabel_probabilities
@@ -107,7 +107,7 @@ class TerrainClassifier:
         self.svm_C = svm_C
         self.adaptive_rule = adaptive_rule
         self.knn_class_weight = knn_class_weight
-        class_vote_weights(torch.zeros(1, dtype=torch.int64), 1, knn_class_weight)  # refuse a bad name now
+        check_class_weight(knn_class_weight)
         self._fitted_version: int | None = None
         self._fitted_id: int | None = None
 

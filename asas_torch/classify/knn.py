@@ -41,7 +41,7 @@ from asas_torch.kernels import fused_cpu
 
 from .knn_tiles import PreparedLibrary, tiled_search
 
-__all__ = ["knn_search", "vote", "class_vote_weights", "KNNClassifier", "loo_neighbors", "PreparedLibrary"]
+__all__ = ["knn_search", "vote", "check_class_weight", "class_vote_weights", "KNNClassifier", "loo_neighbors", "PreparedLibrary"]
 
 #: Libraries under this many rows per neighbour take one plain ``topk``.
 _MIN_ROWS_PER_K = 16
@@ -158,6 +158,17 @@ def knn_search(
     return out_d, out_i
 
 
+def check_class_weight(class_weight: str | None) -> str | None:
+    """``class_weight`` as the vote weighting it names: None (also for the
+    config's ``"none"``) or ``"balanced"``; anything else is a ``ValueError``
+    naming it."""
+    if class_weight is None or class_weight == "none":
+        return None
+    if class_weight != "balanced":
+        raise ValueError(f"class_weight: {class_weight!r} is not one of 'balanced', 'none', None")
+    return class_weight
+
+
 def class_vote_weights(labels: torch.Tensor, n_classes: int, class_weight: str | None) -> torch.Tensor | None:
     """Per-class vote weights ``(C,)`` float64 for a library's ``labels``:
     None for ``class_weight`` None or ``"none"`` (the config's spelling;
@@ -171,10 +182,8 @@ def class_vote_weights(labels: torch.Tensor, n_classes: int, class_weight: str |
         >>> class_vote_weights(torch.tensor([0, 0, 0, 1]), 2, "balanced").tolist()
         [0.6666666666666666, 2.0]
     """
-    if class_weight is None or class_weight == "none":
+    if check_class_weight(class_weight) is None:
         return None
-    if class_weight != "balanced":
-        raise ValueError(f"class_weight: {class_weight!r} is not one of 'balanced', 'none', None")
     counts = torch.bincount(labels.reshape(-1).cpu(), minlength=n_classes).to(torch.float64)
     present = counts > 0
     w = torch.zeros(n_classes, dtype=torch.float64)

@@ -102,10 +102,11 @@ def _fused_resize(x, rows, cols_all, widths) -> bool:
     return banded_rows_apply(rows) and banded_rows_apply(_column_matrices(cols_all, widths))
 
 
-def _hog_block(x, rows, cols_all, widths, identity, n_orientations, magnitude):
+def _hog_block(x, rows, cols_all, widths, identity, n_orientations, magnitude, fused_resize):
     """``(b, h, w)`` cells -> ``(b, S, n_orientations)`` histograms; ``rows``
     (``(m_h, h)`` per resized scale) and ``cols_all`` (``(w, sum m_w)``, the
-    column matrices stacked) on ``x``'s device in its dtype."""
+    column matrices stacked) on ``x``'s device in its dtype; ``fused_resize``:
+    :func:`_fused_resize` of them."""
     # A constant cell must give exactly zero, but the resize of a constant is
     # constant only up to rounding (its rows sum to 1 up to rounding), which
     # l1/l2 would blow up into a histogram of noise. With the cell's own size
@@ -119,7 +120,7 @@ def _hog_block(x, rows, cols_all, widths, identity, n_orientations, magnitude):
     sizes = iter([r.shape[0] * m for r, m in zip(rows, widths)])
     factors = [1.0 / (x.shape[1] * x.shape[2] if same else next(sizes)) if magnitude == "mean" else 1.0
                for same in identity]
-    if _fused_resize(x, rows, cols_all, widths):
+    if fused_resize:
         from asas_torch.kernels import hog_histograms_separable
 
         # Both passes of the resize in the kernel, per cell and banded, while
@@ -153,7 +154,8 @@ def _hog_descriptors(cells, rows, cols, plan, n_orientations, magnitude, ri, mir
     x = cells[:, 0].to(dtype)
     rows = [_on(r, x) for r in rows]
     cols = _on(cols, x)
-    if dtype == torch.float32:
+    fused = _fused_resize(x, rows, cols, plan.widths)
+    if dtype == torch.float32 and not fused:
         # Zero columns up to a multiple of 8 (the AVX width) make the skinny
         # column GEMM about 15% faster; the extra columns are never read and
         # the results matched the unpadded ones bit for bit. float64 stays
@@ -162,10 +164,9 @@ def _hog_descriptors(cells, rows, cols, plan, n_orientations, magnitude, ri, mir
     # On the CPU, the torch path's sub-batches keep its intermediates in
     # cache; the fused resize keeps none, so it takes the batch in one call
     # (one parallel region, not one per sub-batch).
-    whole = x.device.type != "cpu" or _fused_resize(x, rows, cols, plan.widths)
-    step = x.shape[0] if whole else _SUB_BATCH
-    hist = torch.cat([_hog_block(x[i : i + step], rows, cols, plan.widths, plan.identity, n_orientations, magnitude)
-                      for i in range(0, x.shape[0], step)])
+    step = x.shape[0] if fused or x.device.type != "cpu" else _SUB_BATCH
+    hist = torch.cat([_hog_block(x[i : i + step], rows, cols, plan.widths, plan.identity, n_orientations, magnitude,
+                                 fused) for i in range(0, x.shape[0], step)])
     # Constant cells (see _hog_block) are zeroed, then the bins rolled.
     constant_scale = plan.identity.index(True) if any(plan.identity) else -1
     if fused_cpu(hist):

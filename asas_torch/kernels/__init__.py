@@ -10,7 +10,8 @@ the torch ops, which stay the definition (any device, differentiable), and
 the tests check the kernels against them (docs/descriptors.md).
 
 - :func:`hog_histograms`: HOG gradients, magnitudes and binning (:func:`hog_histograms_separable`:
-  with both passes of the resize, banded); :func:`hog_finish`: constant cells and rotational invariance.
+  with both passes of the resize, banded); :func:`hog_finish`: constant cells, rotational invariance and
+  mirror symmetry.
 - :func:`gabor_mean_magnitudes`: GIST's recombination of separable Gabor responses.
 - :func:`mr8_texton_histograms`: MR8 maxima, nearest texton and counts (:func:`mr8_mirror_histograms`:
   the same from transforms over the cell's mirror period, each read at four mirrored positions).
