@@ -1,0 +1,183 @@
+"""Test-time batch-norm adaptation of the CNN baseline on the sol splits (issue 12).
+
+The CNN's batch-norm layers normalise with the statistics of the training
+cells. Re-estimating them on the cells to classify (AdaBN: Y. Li, N. Wang,
+J. Shi, X. Hou, J. Liu, "Adaptive batch normalization for practical domain
+adaptation", Pattern Recognition 80 (2018) 109-117) is the cheapest domain
+adaptation there is: no labels, no retraining, one forward pass over the
+target cells. Each network here trains exactly as ``scripts/cnn_variants.py``
+trains its default variant (``cell``: at most 20 epochs, validation on
+whole held-out training sols); the same weights are then scored
+
+- ``none``: as trained;
+- ``all``: every batch norm's mean and variance replaced by those of the
+  whole test side (the unlabelled cells of the later sols, or of the fold);
+- ``all, alpha 0.5``: the mean of the training and the test statistics
+  (the prior-weighted form of S. Schneider et al., "Improving robustness
+  against common corruptions by covariate shift adaptation", NeurIPS 2020);
+- ``stem``: only the first layer's batch norm adapted (the layer nearest
+  to exposure, blur and noise, farthest from the classes);
+- ``per scene``: every batch norm adapted on each panorama's own cells (what
+  a rover could do one image at a time; panoramas with fewer than 16 test
+  cells keep the training statistics);
+
+each with and without test-time averaging over the 8 symmetries.
+
+    python scripts/cnn_bn_adapt.py                    # both protocols, writes docs/results/cnn_bn_adapt.md
+    python scripts/cnn_bn_adapt.py --protocols sol --seed 1
+
+One JSON per protocol and seed goes to ``--out`` (default ``runs/cnn_bn_adapt``);
+the page is written from every stored JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "scripts"))
+
+import cnn_variants  # noqa: E402
+from asas_torch.data.cells import LabelledCells  # noqa: E402
+from asas_torch.data.dataset import CellFolder  # noqa: E402
+
+CLASSES = cnn_variants.CLASSES
+#: Adaptations: (name, which batch norms, weight of the training statistics).
+ADAPTATIONS = [("none", None, 1.0), ("all", "all", 0.0), ("all, alpha 0.5", "all", 0.5), ("stem", "stem", 0.0)]
+MIN_SCENE_CELLS = 16
+
+
+def adapted(model: nn.Module, cells: torch.Tensor, which: str, alpha: float) -> nn.Module:
+    """A copy of ``model`` whose batch norms (``which``: ``all`` or ``stem``)
+    hold ``alpha`` x their training statistics + ``1 - alpha`` x those of
+    ``cells`` (one pass over all of them, dropout off)."""
+    m = copy.deepcopy(model).eval()
+    norms = [b for b in m.modules() if isinstance(b, nn.BatchNorm2d)]
+    if which == "stem":
+        norms = norms[:1]
+    saved = [(b.running_mean.clone(), b.running_var.clone()) for b in norms]
+    for b in norms:
+        b.reset_running_stats()
+        b.momentum = None  # a cumulative average: with one batch, exactly its statistics
+        b.train()
+    with torch.no_grad():
+        m(cells)
+    for b, (mu, var) in zip(norms, saved):
+        b.running_mean.mul_(1 - alpha).add_(alpha * mu)
+        b.running_var.mul_(1 - alpha).add_(alpha * var)
+        b.eval()
+    return m
+
+
+def softmax(model: nn.Module, cells: torch.Tensor, tta: bool) -> np.ndarray:
+    with torch.no_grad():
+        if not tta:
+            return F.softmax(model(cells), 1).numpy()
+        total = 0.0
+        for turns in range(4):
+            turned = torch.rot90(cells, turns, dims=(-2, -1))
+            for view in (turned, turned.flip(-1)):
+                total = total + F.softmax(model(view), 1)
+        return (total / 8).numpy()
+
+
+def run(cells: LabelledCells, protocol: str, cut: int, seed: int) -> dict:
+    names = [a[0] for a in ADAPTATIONS] + ["per scene"]
+    probas = {(n, tta): [] for n in names for tta in (False, True)}
+    truth = []
+    for i, (tr, te) in enumerate(cnn_variants._folds(cells, protocol, cut)):
+        train, test = cells.subset(torch.as_tensor(tr)), cells.subset(torch.as_tensor(te))
+        clf, fit_s = cnn_variants._fit(train, cnn_variants.VARIANTS["cell"], seed)
+        model, x = clf.model_.eval(), test.cells
+        truth.append(np.asarray(test.labels))
+        scenes = np.asarray(test.groups)
+        for tta in (False, True):
+            for name, which, alpha in ADAPTATIONS:
+                mdl = model if which is None else adapted(model, x, which, alpha)
+                probas[(name, tta)].append(softmax(mdl, x, tta))
+            p = np.zeros((len(x), len(CLASSES)), dtype=np.float32)
+            for s in np.unique(scenes):
+                at = np.flatnonzero(scenes == s)
+                mdl = adapted(model, x[at], "all", 0.0) if len(at) >= MIN_SCENE_CELLS else model
+                p[at] = softmax(mdl, x[at], tta)
+            probas[("per scene", tta)].append(p)
+        print(f"{protocol} fold {i}: fit {fit_s:.0f} s, best epoch {clf.best_epoch_} of {clf.epochs_run_}", flush=True)
+    y = np.concatenate(truth)
+    rows = []
+    for (name, tta), ps in probas.items():
+        m = cnn_variants._scored(y, np.concatenate(ps).argmax(1))
+        rows.append({"adaptation": name, "tta": tta, "average": m["average"], "minimum": m["minimum"],
+                     "per_class": m["per_class"]})
+    return {"protocol": protocol, "seed": seed, "n_test": int(len(y)), "rows": rows}
+
+
+def report(out_dir: Path) -> str:
+    results = sorted((json.loads(p.read_text()) for p in out_dir.glob("*.json")),
+                     key=lambda r: (cnn_variants.PROTOCOLS.index(r["protocol"]), r["seed"]))
+    lines = ["| protocol | seed | batch-norm statistics | TTA | sand | bedrock | gravel | **average** | minimum |",
+             "|---|---|---|---|---|---|---|---|---|"]
+    pct = cnn_variants._pct
+    for r in results:
+        for row in r["rows"]:
+            lines.append(f"| {r['protocol']} | {r['seed']} | {row['adaptation']} | {'8' if row['tta'] else '-'} | "
+                         + " | ".join(pct(row["per_class"][c]) for c in CLASSES)
+                         + f" | **{pct(row['average'])}** | {pct(row['minimum'])} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--cells", default=str(ROOT.parent / "shared/data/mars/cells"))
+    p.add_argument("--protocols", default="sol,sol-range", help="comma-separated: sol, sol-range")
+    p.add_argument("--cut", type=int, default=401, help="first test sol of the sol split (default 401)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--threads", type=int, default=1, help="torch threads (default 1)")
+    p.add_argument("--out", default=str(ROOT / "runs/cnn_bn_adapt"))
+    p.add_argument("--page", default=str(ROOT / "docs/results/cnn_bn_adapt.md"))
+    p.add_argument("--report", action="store_true", help="only write the page from the stored results")
+    args = p.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if not args.report:
+        protocols = [v for v in args.protocols.split(",") if v]
+        bad = [v for v in protocols if v not in cnn_variants.PROTOCOLS]
+        if bad:
+            p.error(f"unknown protocol: {', '.join(bad)}")
+        torch.set_num_threads(args.threads)
+        cells = LabelledCells.from_folder(CellFolder(args.cells, classes=CLASSES))
+        for protocol in protocols:
+            r = run(cells, protocol, args.cut, args.seed)
+            (out / f"{protocol}__seed{args.seed}.json").write_text(json.dumps(r, indent=2))
+    table = report(out)
+    page = Path(args.page)
+    page.write_text(PAGE_HEAD + table)
+    print(table)
+    return 0
+
+
+PAGE_HEAD = """# Test-time batch-norm adaptation of the CNN (issue 12)
+
+Command: `python scripts/cnn_bn_adapt.py` (and `--protocols sol --seed 1`);
+method, protocols and the adaptations: the script's docstring. The CNN is
+the default `cell` variant trained as in
+[cnn_variants.md](cnn_variants.md); only the batch-norm statistics used at
+test time differ between rows of one protocol and seed. `sol`: train sols <
+401, test sols 401-429 (975 cells); `sol-range`: the 5 leave-sol-range-out
+folds, confusions summed. Per-class accuracy, %; **average** is the
+per-class average. What the rows say: docs/classification.md, "Test-time
+batch-norm adaptation (AdaBN) lost".
+
+"""
+
+if __name__ == "__main__":
+    raise SystemExit(main())
