@@ -17,6 +17,12 @@ whole held-out training sols); the same weights are then scored
   against common corruptions by covariate shift adaptation", NeurIPS 2020);
 - ``stem``: only the first layer's batch norm adapted (the layer nearest
   to exposure, blur and noise, farthest from the classes);
+- ``all, class-weighted``: every batch norm adapted on the test cells
+  weighted so that their class mix is the training cells' (weight of a cell:
+  the training share of its predicted class over the test share of that
+  class; predictions of the unadapted network, then twice of the network
+  adapted so): the statistics of a batch carry its class mix, and this
+  takes the mix out;
 - ``per scene``: every batch norm adapted on each panorama's own cells (what
   a rover could do one image at a time; panoramas with fewer than 16 test
   cells keep the training statistics);
@@ -79,6 +85,49 @@ def adapted(model: nn.Module, cells: torch.Tensor, which: str, alpha: float) -> 
     return m
 
 
+def adapted_weighted(model: nn.Module, cells: torch.Tensor, weights: torch.Tensor) -> nn.Module:
+    """A copy of ``model`` whose batch norms hold the ``weights``-weighted
+    mean and variance of their inputs over ``cells`` (each layer's input
+    computed through the layers already adapted)."""
+    m = copy.deepcopy(model).eval()
+    w = (weights / weights.sum()).view(-1, 1, 1, 1)
+
+    def forward(bn, x):
+        mu = (w * x.mean(dim=(2, 3), keepdim=True)).sum(0).flatten()
+        var = (w * (x - mu.view(1, -1, 1, 1)).square().mean(dim=(2, 3), keepdim=True)).sum(0).flatten()
+        bn.running_mean.copy_(mu)
+        bn.running_var.copy_(var)
+        return F.batch_norm(x, mu, var, bn.weight, bn.bias, False, 0.0, bn.eps)
+
+    norms = [b for b in m.modules() if isinstance(b, nn.BatchNorm2d)]
+    for b in norms:
+        b.forward = forward.__get__(b)
+    with torch.no_grad():
+        m(cells)
+    for b in norms:
+        del b.forward
+    return m
+
+
+def class_weights(pred: np.ndarray, train_share: np.ndarray) -> torch.Tensor:
+    """Per test cell: the training share of its predicted class over the
+    test share of that class (classes never predicted weigh nothing)."""
+    test_share = np.bincount(pred, minlength=len(train_share)) / len(pred)
+    ratio = np.divide(train_share, test_share, out=np.zeros_like(train_share), where=test_share > 0)
+    return torch.as_tensor(ratio[pred], dtype=torch.float32)
+
+
+def class_weighted(model: nn.Module, cells: torch.Tensor, train_share: np.ndarray, rounds: int = 3) -> nn.Module:
+    """``adapted_weighted`` with the weights of :func:`class_weights`, from
+    the unadapted network's predictions, then ``rounds - 1`` times from the
+    last adapted network's."""
+    current = model
+    for _ in range(rounds):
+        pred = softmax(current, cells, False).argmax(1)
+        current = adapted_weighted(model, cells, class_weights(pred, train_share))
+    return current
+
+
 def softmax(model: nn.Module, cells: torch.Tensor, tta: bool) -> np.ndarray:
     with torch.no_grad():
         if not tta:
@@ -92,7 +141,7 @@ def softmax(model: nn.Module, cells: torch.Tensor, tta: bool) -> np.ndarray:
 
 
 def run(cells: LabelledCells, protocol: str, cut: int, seed: int) -> dict:
-    names = [a[0] for a in ADAPTATIONS] + ["per scene"]
+    names = [a[0] for a in ADAPTATIONS] + ["all, class-weighted", "per scene"]
     probas = {(n, tta): [] for n in names for tta in (False, True)}
     truth = []
     for i, (tr, te) in enumerate(cnn_variants._folds(cells, protocol, cut)):
@@ -101,10 +150,13 @@ def run(cells: LabelledCells, protocol: str, cut: int, seed: int) -> dict:
         model, x = clf.model_.eval(), test.cells
         truth.append(np.asarray(test.labels))
         scenes = np.asarray(test.groups)
+        share = np.bincount(np.asarray(train.labels), minlength=len(CLASSES)) / len(train.labels)
+        weighted = class_weighted(model, x, share)
         for tta in (False, True):
             for name, which, alpha in ADAPTATIONS:
                 mdl = model if which is None else adapted(model, x, which, alpha)
                 probas[(name, tta)].append(softmax(mdl, x, tta))
+            probas[("all, class-weighted", tta)].append(softmax(weighted, x, tta))
             p = np.zeros((len(x), len(CLASSES)), dtype=np.float32)
             for s in np.unique(scenes):
                 at = np.flatnonzero(scenes == s)
