@@ -19,7 +19,12 @@ Per library size:
   60 cells at a time into a library full to its per-class capacity (so
   every add evicts), in cells/s, with the library checked against a
   reference FIFO afterwards;
-- the process's peak RSS after each size.
+- the process's peak RSS after each size;
+- the search's own distance product alone (a block of 64 queries times a
+  5,120-row tile, ``D + 1`` deep, one product per core at once, as the
+  search runs them): the rate this shape of matrix product reaches on the
+  machine, and so the most any exact float32 search of this form could be
+  against FAISS (that rate over FAISS's achieved GFLOP/s).
 
 Rates are queries per second of wall time (best of the interleaved
 repeats) and per CPU-second (process time over all threads, which other load
@@ -132,6 +137,42 @@ def bench_search(n_lib: int, n_queries: int, repeats: int, ceil: dict, seed: int
     return res
 
 
+def tile_product_flops(dim: int, seconds: float = 1.0) -> float:
+    """FLOP/s of the search's distance product alone: ``64 x (dim + 1)`` times
+    ``(dim + 1) x 5,120`` ``torch.mm`` into a preallocated tile, one per core
+    at once on threads of their own (torch on one thread each), as
+    :func:`asas_torch.classify.knn_tiles.tiled_search` runs them."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    import torch
+
+    from asas_torch.classify import knn_tiles
+
+    rows, width, depth = knn_tiles._BLOCK_ROWS, knn_tiles._TILE_ROWS, dim + 1
+    workers = max(1, torch.get_num_threads())
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        def run(reps: int) -> None:
+            a, b, out = torch.randn(rows, depth), torch.randn(depth, width), torch.empty(rows, width)
+            for _ in range(reps):
+                torch.mm(a, b, out=out)
+
+        run(20)
+        t0 = time.perf_counter()
+        run(50)
+        reps = max(50, int(50 * seconds / max(time.perf_counter() - t0, 1e-6)))
+        best = 0.0
+        for _ in range(3):
+            with ThreadPoolExecutor(workers) as pool:
+                t0 = time.perf_counter()
+                list(pool.map(run, [reps] * workers))
+                best = max(best, 2.0 * rows * depth * width * reps * workers / (time.perf_counter() - t0))
+        return best
+    finally:
+        torch.set_num_threads(before)
+
+
 def bench_fifo(n_lib: int, n_adds: int, seed: int = 1, dim: int = DIM) -> dict:
     """``TerrainLibrary.add`` of ADD_BATCH cells at a time into a full FIFO
     library (capacity n_lib / 3 per class), checked against a reference FIFO."""
@@ -188,7 +229,19 @@ def markdown(results: dict) -> str:
                          f"{100 * p['fraction_of_roof']:.1f} % | "
                          + ("-" if name == "ours" else f"{rw:.2f}x") + " | "
                          + ("-" if name == "ours" else f"{rc:.2f}x") + " |")
-    lines += ["", f"Target: ours >= {TARGET_VS_FAISS}x FAISS IndexFlatL2 with the same predictions.", "",
+    lines += ["", f"Target: ours >= {TARGET_VS_FAISS}x FAISS IndexFlatL2 with the same predictions.", ""]
+    if "tile_product_gflops" in results:
+        lines += [f"The search's distance product alone (64 x {results['dim'] + 1} x 5,120 `torch.mm`, one per core "
+                  f"at once): **{results['tile_product_gflops']:.1f} GFLOP/s** in this run. An exact float32 search "
+                  "of this form cannot beat that rate, so it bounds the ratio to FAISS:", "",
+                  "| library | ours, % of the product alone | the most an exact search at that rate is against FAISS |",
+                  "|---:|---:|---:|"]
+        for r in results["search"]:
+            if "max_exact_vs_faiss" in r:
+                lines.append(f"| {r['n_library']:,} | {100 * r['ours_of_tile_product']:.0f} % | "
+                             f"{r['max_exact_vs_faiss']:.2f}x |")
+        lines += [""]
+    lines += [
               "| library | same predictions as FAISS | same neighbour sets as FAISS | same predictions as "
               "scikit-learn (untied votes) | peak RSS MB |", "|---:|---:|---:|---:|---:|"]
     for r in results["search"]:
@@ -242,6 +295,10 @@ def main(argv=None) -> int:
         ap.error(f"--dim: expected a positive descriptor length, got {args.dim}")
     results: dict = {"quick": args.quick, "machine": machine, "ceiling": ceil, "dim": args.dim, "search": [],
                      "fifo": []}
+    tile = tile_product_flops(args.dim, 0.3 if args.quick else 1.0)
+    results["tile_product_gflops"] = tile / 1e9
+    print(f"the search's distance product alone (64 x {args.dim + 1} x 5,120, one per core): "
+          f"{tile / 1e9:.1f} GFLOP/s")
     for n_lib in sizes:
         n_q = max(1000, base_q * 10_000 // max(n_lib, 10_000))
         r = bench_search(n_lib, n_q, args.repeats, ceil, dim=args.dim)
@@ -254,6 +311,11 @@ def main(argv=None) -> int:
                          f"{r['peers']['ours']['queries_per_cpu_s'] / p['queries_per_cpu_s']:.2f}x CPU")
             print(f"  {name:<8}{p['queries_per_s']:>10,.0f} q/s {p['queries_per_cpu_s']:>10,.0f} q/CPU-s "
                   f"{100 * p['fraction_of_roof']:5.1f} % of the roof{extra}")
+        if "faiss" in r["peers"]:
+            r["ours_of_tile_product"] = r["peers"]["ours"]["gflop_per_s"] * 1e9 / tile
+            r["max_exact_vs_faiss"] = tile / (r["peers"]["faiss"]["gflop_per_s"] * 1e9)
+            print(f"  ours at {100 * r['ours_of_tile_product']:.0f} % of the product alone; an exact search at the "
+                  f"product's rate would be {r['max_exact_vs_faiss']:.2f}x FAISS")
         if "agree_faiss" in r:
             print(f"  same predictions as FAISS {100 * r['agree_faiss']:.3f} %, same neighbour sets "
                   f"{100 * r['same_neighbour_sets_faiss']:.3f} % (target ours/faiss >= {TARGET_VS_FAISS}x)")
