@@ -187,7 +187,10 @@ class TestSmallestKUpdate:
         return vals, idx
 
     @pytest.mark.parametrize("n_groups,tile,k,dtype", [(50, 400, 25, torch.float32), (25, 100, 25, torch.float32),
-                                                       (40, 40, 3, torch.float64), (7, 210, 1, torch.float32)])
+                                                       (40, 40, 3, torch.float64), (7, 210, 1, torch.float32),
+                                                       # odd numbers of runs per group (9 and 3): the
+                                                       # group minima alternate between two buffers
+                                                       (30, 270, 10, torch.float32), (16, 48, 5, torch.float64)])
     def test_equals_stable_sort(self, n_groups, tile, k, dtype):
         g = torch.Generator().manual_seed(n_groups * tile + k)
         d = torch.randn(90, 3 * tile, generator=g, dtype=dtype)

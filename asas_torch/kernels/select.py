@@ -68,18 +68,31 @@ def _bound(gm, k, half):  # pragma: no cover - compiled
 
 
 @numba.njit(**OPTS)
-def _row_update(row, col0, n_groups, vals, idx, gm, half):  # pragma: no cover - compiled
+def _min_into(x, src, dst):  # pragma: no cover - compiled
+    # dst = elementwise min(x, src); dst is not src, so the loop vectorises
+    # (in place, ``src[g] = min(x[g], src[g])``, LLVM keeps it scalar).
+    for g in range(dst.shape[0]):
+        a = x[g]
+        b = src[g]
+        dst[g] = a if a < b else b
+
+
+@numba.njit(**OPTS)
+def _row_update(row, col0, n_groups, vals, idx, gm, tmp, half):  # pragma: no cover - compiled
     k = vals.shape[0]
     n = row.shape[0]
-    # Minima of the strided groups (column g + j * G in group g): elementwise
-    # over contiguous runs, so it vectorises.
-    for g in range(n_groups):
-        gm[g] = row[g]
-    for s in range(n_groups, n, n_groups):
-        part = row[s:]
-        for g in range(n_groups):
-            x = part[g]
-            gm[g] = x if x < gm[g] else gm[g]
+    # Minima of the strided groups (column g + j * G in group g): the row as
+    # (n / G, G), its runs of G folded elementwise into gm and tmp in turn.
+    runs = row.reshape(n // n_groups, n_groups)
+    n_runs = runs.shape[0]
+    gm[:] = runs[0]
+    for s in range(1, n_runs):
+        if s & 1:
+            _min_into(runs[s], gm, tmp)
+        else:
+            _min_into(runs[s], tmp, gm)
+    if n_runs % 2 == 0:
+        gm[:] = tmp
     bound = vals[k - 1]
     if bound == np.inf:  # first tile: k minima at or below the bound exist
         bound = _bound(gm, k, half)
@@ -97,15 +110,17 @@ def _row_update(row, col0, n_groups, vals, idx, gm, half):  # pragma: no cover -
 @numba.njit(**OPTS)
 def _update_serial(tile, col0, n_groups, vals, idx, half):  # pragma: no cover - compiled
     gm = np.empty(n_groups, tile.dtype)
+    tmp = np.empty(n_groups, tile.dtype)
     for i in range(tile.shape[0]):
-        _row_update(tile[i], col0, n_groups, vals[i], idx[i], gm, half)
+        _row_update(tile[i], col0, n_groups, vals[i], idx[i], gm, tmp, half)
 
 
 @numba.njit(parallel=True, **OPTS)
 def _update_parallel(tile, col0, n_groups, vals, idx, half):  # pragma: no cover - compiled
     for i in numba.prange(tile.shape[0]):
         gm = np.empty(n_groups, tile.dtype)
-        _row_update(tile[i], col0, n_groups, vals[i], idx[i], gm, half)
+        tmp = np.empty(n_groups, tile.dtype)
+        _row_update(tile[i], col0, n_groups, vals[i], idx[i], gm, tmp, half)
 
 
 def smallest_k_update(tile: torch.Tensor, col0: int, n_groups: int, vals: torch.Tensor, idx: torch.Tensor) -> None:
