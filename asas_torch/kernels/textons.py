@@ -175,7 +175,8 @@ def _prepare(name, raw, textons, out):
 
 
 @numba.njit(**OPTS)
-def _cell_mirror(rows, c, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_sq, resp, views, best, label, out):
+def _cell_mirror(rows, c, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_sq, resp, views, fold, best, label,
+                 out):
     # pragma: no cover - compiled
     # rows: (B, C, P, 2 Q) float view of the transforms over the mirror
     # period, each row (re, im) interleaved; transform t is part t % 2 of
@@ -187,7 +188,10 @@ def _cell_mirror(rows, c, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_s
     # flat interleaved row into 1-D rows, which vectorises (measured 3x
     # faster than through strided (B, C, P, Q, 2) views); two views per
     # filter measured 1.15x faster than four weights.
-    # resp, best, label as in _cell_textons.
+    # fold: (w,) scratch: the maximum over orientations goes out of place
+    # (into fold, then copied back), which vectorises; in place LLVM kept it
+    # scalar (vmaxss; measured on AVX2, Numba 0.68). resp, best, label as in
+    # _cell_textons.
     p, q2 = rows.shape[2], rows.shape[3]
     n_filters = tr.shape[0]
     for g in range(resp.shape[0]):
@@ -227,7 +231,8 @@ def _cell_mirror(rows, c, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_s
                 else:
                     for x in range(w):
                         v = abs(ka * a[x] + kb * b[x])
-                        dst[x] = max(v, dst[x])
+                        fold[x] = max(v, dst[x])
+                    dst[:] = fold
         first = last
     _nearest_counts(resp, h * w, textons, half_sq, best, label, out[c])
 
@@ -237,10 +242,12 @@ def _mirror_serial(rows, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_sq
     # pragma: no cover - compiled
     resp = np.empty((textons.shape[1], h * w), rows.dtype)
     views = np.empty((2, 4, w), rows.dtype)
+    fold = np.empty(w, rows.dtype)
     best = np.empty(h * w, rows.dtype)
     label = np.zeros(h * w, np.int32)
     for c in range(out.shape[0]):
-        _cell_mirror(rows, c, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_sq, resp, views, best, label, out)
+        _cell_mirror(rows, c, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_sq, resp, views, fold, best, label,
+                     out)
 
 
 @numba.njit(parallel=True, **OPTS)
@@ -249,9 +256,11 @@ def _mirror_parallel(rows, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_
     for c in numba.prange(out.shape[0]):
         resp = np.empty((textons.shape[1], h * w), rows.dtype)
         views = np.empty((2, 4, w), rows.dtype)
+        fold = np.empty(w, rows.dtype)
         best = np.empty(h * w, rows.dtype)
         label = np.zeros(h * w, np.int32)
-        _cell_mirror(rows, c, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_sq, resp, views, best, label, out)
+        _cell_mirror(rows, c, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_sq, resp, views, fold, best, label,
+                     out)
 
 
 @lru_cache(maxsize=16)
