@@ -14,7 +14,8 @@ whole held-out training sols); the same weights are then scored
   whole test side (the unlabelled cells of the later sols, or of the fold);
 - ``all, alpha 0.5``: the mean of the training and the test statistics
   (the prior-weighted form of S. Schneider et al., "Improving robustness
-  against common corruptions by covariate shift adaptation", NeurIPS 2020);
+  against common corruptions by covariate shift adaptation", NeurIPS 2020),
+  each layer's taken through the blended layers before it;
 - ``stem``: only the first layer's batch norm adapted (the layer nearest
   to exposure, blur and noise, farthest from the classes);
 - ``all, class-weighted``: every batch norm adapted on the test cells
@@ -63,43 +64,28 @@ ADAPTATIONS = [("none", None, 1.0), ("all", "all", 0.0), ("all, alpha 0.5", "all
 MIN_SCENE_CELLS = 16
 
 
-def adapted(model: nn.Module, cells: torch.Tensor, which: str, alpha: float) -> nn.Module:
+def adapted(model: nn.Module, cells: torch.Tensor, which: str = "all", alpha: float = 0.0,
+            weights: torch.Tensor | None = None) -> nn.Module:
     """A copy of ``model`` whose batch norms (``which``: ``all`` or ``stem``)
-    hold ``alpha`` x their training statistics + ``1 - alpha`` x those of
-    ``cells`` (one pass over all of them, dropout off)."""
+    hold ``alpha`` x their training statistics + ``1 - alpha`` x the mean
+    and (unbiased, as batch norm keeps it) variance of their inputs over
+    ``cells``, each cell weighted by ``weights`` (None: equally); each
+    layer's input goes through the layers before it already adapted."""
     m = copy.deepcopy(model).eval()
     norms = [b for b in m.modules() if isinstance(b, nn.BatchNorm2d)]
     if which == "stem":
         norms = norms[:1]
-    saved = [(b.running_mean.clone(), b.running_var.clone()) for b in norms]
-    for b in norms:
-        b.reset_running_stats()
-        b.momentum = None  # a cumulative average: with one batch, exactly its statistics
-        b.train()
-    with torch.no_grad():
-        m(cells)
-    for b, (mu, var) in zip(norms, saved):
-        b.running_mean.mul_(1 - alpha).add_(alpha * mu)
-        b.running_var.mul_(1 - alpha).add_(alpha * var)
-        b.eval()
-    return m
-
-
-def adapted_weighted(model: nn.Module, cells: torch.Tensor, weights: torch.Tensor) -> nn.Module:
-    """A copy of ``model`` whose batch norms hold the ``weights``-weighted
-    mean and variance of their inputs over ``cells`` (each layer's input
-    computed through the layers already adapted)."""
-    m = copy.deepcopy(model).eval()
-    w = (weights / weights.sum()).view(-1, 1, 1, 1)
+    w = torch.ones(len(cells)) if weights is None else weights
+    w = (w / w.sum()).view(-1, 1, 1, 1)
 
     def forward(bn, x):
+        n = x.shape[0] * x.shape[2] * x.shape[3]
         mu = (w * x.mean(dim=(2, 3), keepdim=True)).sum(0).flatten()
-        var = (w * (x - mu.view(1, -1, 1, 1)).square().mean(dim=(2, 3), keepdim=True)).sum(0).flatten()
-        bn.running_mean.copy_(mu)
-        bn.running_var.copy_(var)
-        return F.batch_norm(x, mu, var, bn.weight, bn.bias, False, 0.0, bn.eps)
+        var = (w * (x - mu.view(1, -1, 1, 1)).square().mean(dim=(2, 3), keepdim=True)).sum(0).flatten() * n / (n - 1)
+        bn.running_mean.mul_(alpha).add_((1 - alpha) * mu)
+        bn.running_var.mul_(alpha).add_((1 - alpha) * var)
+        return F.batch_norm(x, bn.running_mean, bn.running_var, bn.weight, bn.bias, False, 0.0, bn.eps)
 
-    norms = [b for b in m.modules() if isinstance(b, nn.BatchNorm2d)]
     for b in norms:
         b.forward = forward.__get__(b)
     with torch.no_grad():
@@ -118,26 +104,22 @@ def class_weights(pred: np.ndarray, train_share: np.ndarray) -> torch.Tensor:
 
 
 def class_weighted(model: nn.Module, cells: torch.Tensor, train_share: np.ndarray, rounds: int = 3) -> nn.Module:
-    """``adapted_weighted`` with the weights of :func:`class_weights`, from
-    the unadapted network's predictions, then ``rounds - 1`` times from the
-    last adapted network's."""
+    """:func:`adapted` with the weights of :func:`class_weights`, from the
+    unadapted network's predictions, then ``rounds - 1`` times from the last
+    adapted network's."""
     current = model
     for _ in range(rounds):
-        pred = softmax(current, cells, False).argmax(1)
-        current = adapted_weighted(model, cells, class_weights(pred, train_share))
+        with torch.no_grad():
+            pred = current(cells).argmax(1).numpy()
+        current = adapted(model, cells, weights=class_weights(pred, train_share))
     return current
 
 
-def softmax(model: nn.Module, cells: torch.Tensor, tta: bool) -> np.ndarray:
-    with torch.no_grad():
-        if not tta:
-            return F.softmax(model(cells), 1).numpy()
-        total = 0.0
-        for turns in range(4):
-            turned = torch.rot90(cells, turns, dims=(-2, -1))
-            for view in (turned, turned.flip(-1)):
-                total = total + F.softmax(model(view), 1)
-        return (total / 8).numpy()
+def scored_proba(clf, model: nn.Module, cells: torch.Tensor, tta: bool) -> np.ndarray:
+    """``clf.predict_proba`` (with or without TTA) through ``model``."""
+    view = copy.copy(clf)
+    view.model_, view.tta = model, tta
+    return view.predict_proba(cells).numpy()
 
 
 def run(cells: LabelledCells, protocol: str, cut: int, seed: int) -> dict:
@@ -149,19 +131,19 @@ def run(cells: LabelledCells, protocol: str, cut: int, seed: int) -> dict:
         clf, fit_s = cnn_variants._fit(train, cnn_variants.VARIANTS["cell"], seed)
         model, x = clf.model_.eval(), test.cells
         truth.append(np.asarray(test.labels))
-        scenes = np.asarray(test.groups)
         share = np.bincount(np.asarray(train.labels), minlength=len(CLASSES)) / len(train.labels)
-        weighted = class_weighted(model, x, share)
+        models = {name: model if which is None else adapted(model, x, which, alpha)
+                  for name, which, alpha in ADAPTATIONS}
+        models["all, class-weighted"] = class_weighted(model, x, share)
+        scenes = np.asarray(test.groups)
+        per_scene = [(at, adapted(model, x[at]) if len(at) >= MIN_SCENE_CELLS else model)
+                     for at in (np.flatnonzero(scenes == s) for s in np.unique(scenes))]
         for tta in (False, True):
-            for name, which, alpha in ADAPTATIONS:
-                mdl = model if which is None else adapted(model, x, which, alpha)
-                probas[(name, tta)].append(softmax(mdl, x, tta))
-            probas[("all, class-weighted", tta)].append(softmax(weighted, x, tta))
+            for name, mdl in models.items():
+                probas[(name, tta)].append(scored_proba(clf, mdl, x, tta))
             p = np.zeros((len(x), len(CLASSES)), dtype=np.float32)
-            for s in np.unique(scenes):
-                at = np.flatnonzero(scenes == s)
-                mdl = adapted(model, x[at], "all", 0.0) if len(at) >= MIN_SCENE_CELLS else model
-                p[at] = softmax(mdl, x[at], tta)
+            for at, mdl in per_scene:
+                p[at] = scored_proba(clf, mdl, x[at], tta)
             probas[("per scene", tta)].append(p)
         print(f"{protocol} fold {i}: fit {fit_s:.0f} s, best epoch {clf.best_epoch_} of {clf.epochs_run_}", flush=True)
     y = np.concatenate(truth)
