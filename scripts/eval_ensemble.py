@@ -6,7 +6,12 @@ variant (``cell``: at most 20 epochs, validation on whole held-out training
 sols, seeds 0, 1 and 2: ``cnn`` is seed 0, ``cnn_seeds`` the mean of the
 three networks' softmax, a seed ensemble), the SVM (config defaults) on
 default HOG and on fused HOG + Textons (fitted on the training cells), and
-k-NN + adaptive IT on HOG (config defaults); the probabilities (``predict_proba``, as ``asas eval``'s
+k-NN + adaptive IT on HOG (config defaults); screened besides them (the
+second round): the SVM and k-NN + adaptive IT on GIST, on Textons and on
+fused HOG + GIST + Textons, gradient-boosted trees and logistic regression
+(scikit-learn) on that fused block, and the CNN variant ``baseline``
+(``cnn_dataset``: standardised over the training cells as a whole) with the
+same three seeds. The probabilities (``predict_proba``, as ``asas eval``'s
 ``method_probas`` gives them) of every test cell are cached, so the report
 needs no retraining. Ensembles are equal-weight averages of the members'
 probabilities, or majority votes (no weight is tuned), scored like every
@@ -58,11 +63,31 @@ from asas_torch.data.dataset import CellFolder  # noqa: E402
 
 CLASSES = cnn_variants.CLASSES
 PROTOCOLS = ("sol-range", "sol")
-DESCRIPTORS = {"hog": {"name": "hog"}, "hog_textons": {"name": "fused", "parts": ["hog", "textons"]}}
+DESCRIPTORS = {"hog": {"name": "hog"}, "hog_textons": {"name": "fused", "parts": ["hog", "textons"]},
+               "gist": {"name": "gist"}, "textons": {"name": "textons"},
+               "hog_gist_textons": {"name": "fused", "parts": ["hog", "gist", "textons"]}}
+#: The harness's methods run on each descriptor (``method_probas``); the
+#: members are ``svm_<descriptor>`` and ``knn_it_<descriptor>``.
+DESCRIPTOR_METHODS = {"hog": ("svm", "knn_it_adaptive"), "hog_textons": ("svm",), "gist": ("svm", "knn_it_adaptive"),
+                      "textons": ("svm", "knn_it_adaptive"), "hog_gist_textons": ("svm", "knn_it_adaptive")}
+#: scikit-learn classifiers screened as members on the fused HOG + GIST +
+#: Textons block (class-balanced sample weights; not methods of the
+#: package): member -> its descriptor.
+SKLEARN_MEMBERS = {"hgb_hog_gist_textons": "hog_gist_textons", "logreg_hog_gist_textons": "hog_gist_textons"}
+#: CNN variants of ``scripts/cnn_variants.py`` trained per fold, each with
+#: the seeds ``CNN_SEEDS``: ``cnn`` is the default (``cell``), ``cnn_dataset``
+#: the training cells' standardisation as a whole (``baseline``).
+CNN_MEMBERS = {"cnn": "cell", "cnn_dataset": "baseline"}
 #: Seeds of the CNN; ``cnn_seeds`` (``_tta``) is the mean of their softmax.
 CNN_SEEDS = (0, 1, 2)
 LABELS = {"cnn": "CNN", "cnn_tta": "CNN TTA", "cnn_seeds": "CNN x3 seeds", "cnn_seeds_tta": "CNN x3 seeds TTA", "svm_hog": "SVM(hog)", "svm_hog_textons": "SVM(hog+textons)",
-          "knn_it_hog": "k-NN+IT(hog)"}
+          "knn_it_hog": "k-NN+IT(hog)", "svm_gist": "SVM(gist)", "svm_textons": "SVM(textons)",
+          "svm_hog_gist_textons": "SVM(hog+gist+textons)", "knn_it_gist": "k-NN+IT(gist)",
+          "knn_it_textons": "k-NN+IT(textons)", "knn_it_hog_gist_textons": "k-NN+IT(hog+gist+textons)",
+          "hgb_hog_gist_textons": "boosted trees(hog+gist+textons)",
+          "logreg_hog_gist_textons": "logistic regression(hog+gist+textons)",
+          "cnn_dataset": "CNN-dataset", "cnn_dataset_tta": "CNN-dataset TTA", "cnn_dataset_seeds": "CNN-dataset x3 seeds",
+          "cnn_dataset_seeds_tta": "CNN-dataset x3 seeds TTA"}
 #: Single methods, the equal-weight averages of probabilities ("mean") and
 #: majority votes of the members' argmax (ties to the larger mean
 #: probability; "vote": free of the members' probability scales).
@@ -72,7 +97,18 @@ ROWS = [("mean", m) for m in [
     ("cnn", "svm_hog", "svm_hog_textons"), ("cnn_tta", "svm_hog"), ("cnn_tta", "svm_hog_textons"),
     ("cnn_tta", "svm_hog", "svm_hog_textons"), ("cnn", "svm_hog", "svm_hog_textons", "knn_it_hog"),
     ("cnn_seeds", "svm_hog"), ("cnn_seeds_tta", "svm_hog"), ("cnn_seeds", "knn_it_hog"),
-    ("cnn_seeds_tta", "knn_it_hog"), ("cnn_seeds_tta", "svm_hog", "knn_it_hog")]] + [
+    ("cnn_seeds_tta", "knn_it_hog"), ("cnn_seeds_tta", "svm_hog", "knn_it_hog"),
+    # screened members (the second round): other descriptors, fusion, scikit-learn classifiers, a CNN variant
+    ("svm_gist",), ("svm_textons",), ("svm_hog_gist_textons",), ("knn_it_gist",), ("knn_it_textons",),
+    ("knn_it_hog_gist_textons",), ("hgb_hog_gist_textons",), ("logreg_hog_gist_textons",), ("cnn_dataset",),
+    ("cnn_dataset_tta",), ("cnn_dataset_seeds",), ("cnn_dataset_seeds_tta",),
+    ("svm_hog", "svm_gist", "svm_textons"), ("svm_hog_gist_textons", "knn_it_hog"),
+    ("cnn_seeds", "svm_hog_gist_textons"), ("cnn_seeds_tta", "svm_hog_gist_textons"),
+    ("cnn_seeds_tta", "svm_hog_gist_textons", "knn_it_hog"), ("cnn_seeds_tta", "svm_gist"),
+    ("cnn_seeds_tta", "svm_textons", "knn_it_hog"), ("cnn_seeds_tta", "logreg_hog_gist_textons"),
+    ("cnn_seeds_tta", "hgb_hog_gist_textons", "knn_it_hog"), ("cnn_seeds_tta", "cnn_dataset_seeds_tta"),
+    ("cnn_seeds_tta", "cnn_dataset_seeds_tta", "knn_it_hog"),
+    ("cnn_seeds_tta", "cnn_dataset_seeds_tta", "svm_hog_gist_textons", "knn_it_hog")]] + [
     ("vote", ("cnn", "svm_hog", "svm_hog_textons")), ("vote", ("cnn_tta", "svm_hog", "svm_hog_textons")),
     ("vote", ("cnn", "svm_hog", "svm_hog_textons", "knn_it_hog"))]
 
@@ -120,39 +156,62 @@ def _save(path: Path, pred, proba, **extra) -> None:
     np.savez(path, pred=np.asarray(pred), proba=np.asarray(proba, dtype=np.float32), **extra)
 
 
-def run_fold(train: LabelledCells, test: LabelledCells, out: Path, epochs: int | None) -> None:
-    """Every method of one fold not yet in ``out``."""
+def run_fold(train: LabelledCells, test: LabelledCells, out: Path, epochs: int | None) -> bool:
+    """Every method of one fold not yet in ``out``; whether any was computed."""
     out.mkdir(parents=True, exist_ok=True)
+    computed = False
     np.save(out / "labels.npy", np.asarray(test.labels))
     n = len(CLASSES)
     # A part is done when all its files are there (delete one to recompute it).
-    for name, methods, files in (("hog", ("svm", "knn_it_adaptive"), ("svm_hog", "knn_it_hog")),
-                                 ("hog_textons", ("svm",), ("svm_hog_textons",))):
-        if all((out / f"{f}.npz").exists() for f in files):
+    for name, methods in DESCRIPTOR_METHODS.items():
+        files = [f"svm_{name}"] + [f"knn_it_{name}"] * ("knn_it_adaptive" in methods)
+        sk = [m for m, d in SKLEARN_MEMBERS.items() if d == name]
+        if all((out / f"{f}.npz").exists() for f in files + sk):
             continue
-        t0 = time.perf_counter()
+        t0, computed = time.perf_counter(), True
         _, d_tr, d_te = _descriptors(name, train, test)
         res = method_probas(_setup(methods), train, d_tr, test, d_te, n, seed=0)
         if "knn_it_adaptive" in res:
             _save(out / f"knn_it_{name}.npz", *res["knn_it_adaptive"])
         _save(out / f"svm_{name}.npz", *res["svm"])
+        for m in sk:
+            _save(out / f"{m}.npz", *_sklearn_member(m, d_tr, train.labels, d_te))
         print(f"  {name}: {time.perf_counter() - t0:.0f} s", flush=True)
-    for seed in CNN_SEEDS:
-        tag = "" if seed == 0 else f"_seed{seed}"
-        if (out / f"cnn_tta{tag}.npz").exists():
-            continue
-        params = dict(cnn_variants.VARIANTS["cell"], **({"epochs": epochs} if epochs else {}))
-        clf, fit_s = cnn_variants._fit(train, params, seed=seed)
-        info = {"fit_s": fit_s, "best_epoch": clf.best_epoch_, "epochs_run": clf.epochs_run_}
-        for tta in (False, True):
-            clf.tta = tta
-            proba = clf.predict_proba(test.cells).detach()
-            _save(out / f"cnn{'_tta' if tta else ''}{tag}.npz", proba.argmax(1), proba, info=json.dumps(info))
-        print(f"  cnn seed {seed}: fit {fit_s:.0f} s, best epoch {clf.best_epoch_} of {clf.epochs_run_}", flush=True)
-    for tta in ("", "_tta"):  # the seeds' mean, a member of its own
-        seeds = [np.load(out / f"cnn{tta}{'' if s == 0 else f'_seed{s}'}.npz")["proba"] for s in CNN_SEEDS]
-        mean = np.mean(seeds, axis=0)
-        _save(out / f"cnn_seeds{tta}.npz", mean.argmax(1), mean)
+    for member, variant in CNN_MEMBERS.items():
+        for seed in CNN_SEEDS:
+            tag = "" if seed == 0 else f"_seed{seed}"
+            if (out / f"{member}_tta{tag}.npz").exists():
+                continue
+            computed = True
+            params = dict(cnn_variants.VARIANTS[variant], **({"epochs": epochs} if epochs else {}))
+            clf, fit_s = cnn_variants._fit(train, params, seed=seed)
+            info = {"fit_s": fit_s, "best_epoch": clf.best_epoch_, "epochs_run": clf.epochs_run_}
+            for tta in (False, True):
+                clf.tta = tta
+                proba = clf.predict_proba(test.cells).detach()
+                _save(out / f"{member}{'_tta' if tta else ''}{tag}.npz", proba.argmax(1), proba, info=json.dumps(info))
+            print(f"  {member} seed {seed}: fit {fit_s:.0f} s, best epoch {clf.best_epoch_} of {clf.epochs_run_}",
+                  flush=True)
+        for tta in ("", "_tta"):  # the seeds' mean, a member of its own
+            seeds = [np.load(out / f"{member}{tta}{'' if s == 0 else f'_seed{s}'}.npz")["proba"] for s in CNN_SEEDS]
+            mean = np.mean(seeds, axis=0)
+            _save(out / f"{member}_seeds{tta}.npz", mean.argmax(1), mean)
+    return computed
+
+
+def _sklearn_member(name: str, d_tr, y_tr, d_te):
+    """(predictions, probabilities) of a scikit-learn member, fitted with
+    class-balanced sample weights: gradient-boosted trees (300 rounds,
+    learning rate 0.05) or L2 logistic regression (C = 0.1)."""
+    from sklearn.ensemble import HistGradientBoostingClassifier
+    from sklearn.linear_model import LogisticRegression
+
+    model = (HistGradientBoostingClassifier(max_iter=300, learning_rate=0.05, random_state=0)
+             if name.startswith("hgb_") else LogisticRegression(C=0.1, max_iter=2000))
+    x_tr, x_te, y = np.asarray(d_tr), np.asarray(d_te), np.asarray(y_tr)
+    weights = (len(y) / (len(CLASSES) * np.bincount(y, minlength=len(CLASSES))))[y]
+    proba = model.fit(x_tr, y, sample_weight=weights).predict_proba(x_te)
+    return proba.argmax(1), proba
 
 
 def score(fold_dirs) -> dict:
@@ -184,7 +243,8 @@ def score(fold_dirs) -> dict:
 #: chosen on the test cells themselves (an upper bound, not a method).
 ORACLE = [("cnn", "svm_hog"), ("cnn_tta", "svm_hog"), ("cnn_tta", "svm_hog_textons"),
           ("cnn_tta", "svm_hog", "svm_hog_textons"), ("cnn_tta", "svm_hog", "svm_hog_textons", "knn_it_hog"),
-          ("cnn_seeds_tta", "svm_hog", "svm_hog_textons", "knn_it_hog")]
+          ("cnn_seeds_tta", "svm_hog", "svm_hog_textons", "knn_it_hog"),
+          ("cnn_seeds_tta", "cnn_dataset_seeds_tta", "svm_hog_gist_textons", "knn_it_hog")]
 
 
 def oracle(fold_dirs, members, steps: int = 10) -> dict | None:
@@ -263,19 +323,31 @@ def speed(cells: LabelledCells, n_cells: int = 512, repeats: int = 5) -> dict:
 NEEDS = {"cnn": {"CNN": 1}, "cnn_tta": {"CNN TTA": 1}, "cnn_seeds": {"CNN": len(CNN_SEEDS)},
          "cnn_seeds_tta": {"CNN TTA": len(CNN_SEEDS)}, "svm_hog": {"descriptor hog": 1, "SVM on hog": 1},
          "svm_hog_textons": {"descriptor hog_textons": 1, "SVM on hog_textons": 1},
-         "knn_it_hog": {"descriptor hog": 1, "k-NN on hog": 1}}
+         "knn_it_hog": {"descriptor hog": 1, "k-NN on hog": 1},
+         "cnn_dataset": {"CNN-dataset": 1}, "cnn_dataset_tta": {"CNN-dataset TTA": 1},
+         "cnn_dataset_seeds": {"CNN-dataset": len(CNN_SEEDS)}, "cnn_dataset_seeds_tta": {"CNN-dataset TTA": len(CNN_SEEDS)},
+         **{f"svm_{d}": {f"descriptor {d}": 1, f"SVM on {d}": 1} for d in ("gist", "textons", "hog_gist_textons")}}
+
+
+#: Parts timed as another: the CNN variants differ only in the input's
+#: standardisation, so they cost what the default network costs (but two
+#: variants in one row are two networks, not one shared part).
+TIMED_AS = {"CNN-dataset": "CNN", "CNN-dataset TTA": "CNN TTA"}
 
 
 def _rate(members, rates: dict) -> float | None:
     """cells/s of a row: one over the summed seconds per cell of its parts
     (a descriptor two members share counted once)."""
+    if any(m not in NEEDS for m in members):  # no speed measured for it
+        return None
     parts: dict = {}
     for m in members:
         for part, times in NEEDS[m].items():
             parts[part] = max(parts.get(part, 0), times)
-    if not rates or any(k not in rates for k in parts):
+    keys = {k: TIMED_AS.get(k, k) for k in parts}
+    if not rates or any(k not in rates for k in keys.values()):
         return None
-    return 1.0 / sum(times / rates[k] for k, times in parts.items())
+    return 1.0 / sum(times / rates[keys[k]] for k, times in parts.items())
 
 
 def _pct(x) -> str:
@@ -312,7 +384,26 @@ def conclusion(results: dict, oracles: dict) -> str:
     return " ".join(text)
 
 
-def write_report(results: dict, protos: dict, rates: dict, oracles: dict, overlaps: dict, md_path: Path, command: str) -> None:
+def cpu_name() -> str:
+    """The CPU (Linux ``/proc/cpuinfo``: model name, family and model, the
+    widest vector extension; else ``platform``): CNN trainings are
+    reproducible bit for bit on one kind of CPU only."""
+    import platform
+
+    try:
+        info = {}
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            key, _, value = line.partition(":")
+            info.setdefault(key.strip(), value.strip())
+        flags = info.get("flags", "").split()
+        vec = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
+        return f"{info['model name']} (family {info.get('cpu family', '?')}, model {info.get('model', '?')}), {vec}"
+    except (OSError, KeyError):
+        return platform.processor() or platform.machine()
+
+
+def write_report(results: dict, protos: dict, rates: dict, oracles: dict, overlaps: dict, md_path: Path, command: str,
+                 machine: str = "") -> None:
     head = "| method | " + " | ".join(f"{p} average | {p} minimum | {p} sand / bedrock / gravel" for p in results)
     cfg = ClassifierConfig()
     lines = ["# Ensembles of the CNN and the SVMs on the sol splits (issue 12)", "",
@@ -322,14 +413,21 @@ def write_report(results: dict, protos: dict, rates: dict, oracles: dict, overla
              f"training sols, 1 torch thread; `CNN` is seed 0, `CNN x3 seeds` the mean softmax of seeds "
              f"{', '.join(map(str, CNN_SEEDS))}, a seed ensemble at three times the cost), the SVM ({cfg.svm_kernel}, C = {cfg.svm_C:g}, the config "
              "default) on default HOG and on fused HOG + Textons (dictionary and scaling fitted on the training "
-             f"cells), k-NN + adaptive IT (k = {cfg.k}, {cfg.knn_class_weight} votes) on HOG. Ensembles `A + B` average the members' `predict_proba` with equal weights (no "
+             f"cells), k-NN + adaptive IT (k = {cfg.k}, {cfg.knn_class_weight} votes) on HOG; screened as members in a "
+             "second round: SVM and k-NN + adaptive IT on GIST, Textons and fused HOG + GIST + Textons, "
+             "scikit-learn's gradient-boosted trees (300 rounds, learning rate 0.05) and logistic regression "
+             "(C = 0.1) on the fused block with class-balanced weights, and the CNN standardised over the "
+             "training cells as a whole (`CNN-dataset`, the `baseline` variant, the same seeds). Ensembles `A + B` average the members' `predict_proba` with equal weights (no "
              "weight or temperature tuned on anything; the SVM's softmax of decision values is far less "
              "peaked than the CNN's softmax, so the CNN weighs more where it is sure); `vote of` rows take the "
              "members' majority (ties to the larger mean probability), free of those scales. Every row, single methods included, predicts the argmax of its "
              "(averaged) probabilities; `(own predict)` rows give the method's own `predict` (the SVM's "
              "one-vs-one vote, k-NN's (weighted) vote: the numbers `asas eval` and docs/results/features_sol_split.json "
-             "report, which they equal; the CNN rows equal the `cell` rows of docs/results/cnn_variants.md). Pooled per-class accuracy (%) over "
-             "the test cells of all folds, confusions summed over folds.", "",
+             "report, which they equal; the CNN rows equal the `cell` rows of docs/results/cnn_variants.md where both "
+             "were trained on one kind of CPU: a CPU training is reproducible bit for bit on one machine, not across "
+             "CPUs whose matrix kernels round differently). Pooled per-class accuracy (%) over "
+             "the test cells of all folds, confusions summed over folds."
+             + (f" Members trained on: {machine}." if machine else ""), "",
              *[f"- `{p}`: {d}." for p, d in protos.items()], "",
              f"Command: `{command}` (probabilities cached per fold under `runs/ensemble/`; "
              "`--report` rewrites this page from them).", "",
@@ -391,6 +489,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     cells = LabelledCells.from_folder(CellFolder(args.cells, classes=CLASSES))
     results, protos, oracles, overlaps = {}, {}, {}, {}
+    trained = False
     for proto in protocols:
         pairs, protos[proto] = folds(cells, proto)
         pairs = pairs[:1] if args.quick else pairs
@@ -398,21 +497,25 @@ def main(argv=None) -> int:
         for i, ((tr, te), d) in enumerate(zip(pairs, dirs)):
             if not args.report:
                 print(f"{proto} fold {i + 1}/{len(pairs)}", flush=True)
-                run_fold(cells.subset(torch.as_tensor(tr)), cells.subset(torch.as_tensor(te)), d,
+                trained |= run_fold(cells.subset(torch.as_tensor(tr)), cells.subset(torch.as_tensor(te)), d,
                          2 if args.quick else None)
         results[proto] = score(dirs)
         fits = [json.loads(str(np.load(d / "cnn.npz")["info"]))["fit_s"] for d in dirs if (d / "cnn.npz").exists()]
         protos[proto] += f"; CNN training {sum(fits):.0f} s over {len(fits)} fold(s)"
         oracles[proto] = [(m, oracle(dirs, m)) for m in ORACLE]
         overlaps[proto] = [((a, b), error_overlap(dirs, a, b)) for a, b in PAIRS]
+    machine_path = cache / "machine.txt"  # where the cached members were trained
+    if not args.report and (not machine_path.exists() or trained):
+        machine_path.write_text(cpu_name())
+    machine = machine_path.read_text().strip() if machine_path.exists() else ""
     speed_path = cache / "speed.json"
     if not (args.report or args.no_speed):
         speed_path.write_text(json.dumps(speed(cells), indent=1))
     rates = json.loads(speed_path.read_text()) if speed_path.exists() else {}
     command = "python scripts/eval_ensemble.py" + (" --quick" if args.quick else "")
-    write_report(results, protos, rates, oracles, overlaps, out / "ensemble_sol_split.md", command)
+    write_report(results, protos, rates, oracles, overlaps, out / "ensemble_sol_split.md", command, machine)
     (out / "ensemble_sol_split.json").write_text(json.dumps(
-        {"protocols": protos, "results": results, "speed": rates,
+        {"protocols": protos, "machine": machine, "results": results, "speed": rates,
          "error_overlap": {p: [{"members": list(m), **(o or {})} for m, o in od] for p, od in overlaps.items()},
          "oracle": {p: [{"members": list(m), **(o or {})} for m, o in od] for p, od in oracles.items()}}, indent=1))
     print((out / "ensemble_sol_split.md").read_text())

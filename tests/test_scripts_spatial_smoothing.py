@@ -1,0 +1,58 @@
+"""The smoothing rules of scripts/eval_spatial_smoothing.py on hand-computed cases."""
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def ss():
+    sys.path.insert(0, str(ROOT / "scripts"))
+    spec = importlib.util.spec_from_file_location("eval_spatial_smoothing", ROOT / "scripts" / "eval_spatial_smoothing.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+P = np.array([[0.9, 0.1, 0.0], [0.2, 0.5, 0.3], [0.0, 0.0, 1.0]])
+NB = [[1], [0, 2], []]
+
+
+def test_plain_is_the_weighted_mean_with_the_neighbours(ss):
+    out = ss.smooth(P, NB, P, "plain", 1.0)
+    np.testing.assert_allclose(out[0], [0.55, 0.3, 0.15])  # (0.9 + 0.2, 0.1 + 0.5, 0 + 0.3) / 2
+    np.testing.assert_allclose(out[1], [(0.2 + 0.9) / 3, (0.5 + 0.1) / 3, (0.3 + 1.0) / 3])
+    np.testing.assert_array_equal(out[2], P[2])  # no neighbour: unchanged
+    half = ss.smooth(P, NB, P, "plain", 0.5)
+    np.testing.assert_allclose(half[0], (P[0] + 0.5 * P[1]) / 1.5)
+
+
+def test_low_confidence_smooths_only_uncertain_cells(ss):
+    out = ss.smooth(P, NB, P, "low-confidence", 1.0)
+    np.testing.assert_array_equal(out[0], P[0])  # top 0.9 >= 0.6
+    np.testing.assert_allclose(out[1], (P[1] + P[0] + P[2]) / 3)
+
+
+def test_confidence_weighted_ignores_uniform_neighbours(ss):
+    q = P.copy()
+    q[1] = 1 / 3  # a neighbour with no opinion weighs nothing
+    out = ss.smooth(P, NB, q, "confidence-weighted", 1.0)
+    np.testing.assert_allclose(out[0], P[0])
+    w0, w2 = 1.5 * (0.9 - 1 / 3), 1.5 * (1.0 - 1 / 3)
+    np.testing.assert_allclose(out[1], (P[1] + w0 * q[0] + w2 * q[2]) / (1 + w0 + w2))
+
+
+def test_positions_and_neighbour_agreement(ss):
+    pos = ss.cell_positions(["sand/ms_122_1_x0050_y0200_s50.png", "sand/ms_122_1_x0100_y0250_s50.png",
+                             "gravel/ms_122_1_x0150_y0200_s50.png", "bedrock/ms_137_1_x0100_y0200_s50.png"])
+    assert pos[0] == ("122_1", 50, 200) and pos[3] == ("137_1", 100, 200)
+    # 0-1 diagonal neighbours (same label), 1-2 diagonal (different), 0-2 two apart, 3 another scene
+    agree = ss.neighbour_agreement(pos, [0, 0, 2, 1])
+    assert agree == {"pairs": 4, "same_label": 0.5}
+    with pytest.raises(ValueError, match="x.png"):
+        ss.cell_positions(["x.png"])
