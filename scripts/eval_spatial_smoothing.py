@@ -4,7 +4,7 @@ the labelled-cell set overstates it (issue 12).
 Terrain is spatially coherent, so averaging each cell's class probabilities
 with its 8 grid neighbours' is the obvious next step after the ensembles.
 On ``../shared/data/mars/cells`` it looks like a large gain, but the set
-holds only *pure labelled* cells: 99 % of the neighbour pairs it contains
+holds only *pure labelled* cells: 98 % of the neighbour pairs it contains
 share their label, while in an image a cell's neighbours include soil,
 mixed cells at class boundaries and unlabelled ground. The ten whole scenes
 (``../shared/data/mars/scenes``) give the honest check: every 50 x 50 grid
@@ -40,7 +40,7 @@ Smoothing rules: ``plain`` (``(p + w * sum of neighbours) / (1 + w * n)``),
 
 Usage:
     python scripts/eval_spatial_smoothing.py                   # about 40 min on 2 cores (three CNNs per fold)
-    python scripts/eval_spatial_smoothing.py --cnn-seeds ""    # HOG methods only, about 2 min
+    python scripts/eval_spatial_smoothing.py --cnn-seeds ""    # HOG methods only, under a minute
     python scripts/eval_spatial_smoothing.py --report          # the page from the cache
 
 Writes ``runs/spatial_smoothing/<protocol>/fold<i>.npz`` (probabilities of
