@@ -205,12 +205,12 @@ def _sklearn_member(name: str, d_tr, y_tr, d_te):
     learning rate 0.05) or L2 logistic regression (C = 0.1)."""
     from sklearn.ensemble import HistGradientBoostingClassifier
     from sklearn.linear_model import LogisticRegression
+    from sklearn.utils.class_weight import compute_sample_weight
 
     model = (HistGradientBoostingClassifier(max_iter=300, learning_rate=0.05, random_state=0)
              if name.startswith("hgb_") else LogisticRegression(C=0.1, max_iter=2000))
     x_tr, x_te, y = np.asarray(d_tr), np.asarray(d_te), np.asarray(y_tr)
-    weights = (len(y) / (len(CLASSES) * np.bincount(y, minlength=len(CLASSES))))[y]
-    proba = model.fit(x_tr, y, sample_weight=weights).predict_proba(x_te)
+    proba = model.fit(x_tr, y, sample_weight=compute_sample_weight("balanced", y)).predict_proba(x_te)
     return proba.argmax(1), proba
 
 

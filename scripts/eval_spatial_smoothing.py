@@ -51,7 +51,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import sys
 from pathlib import Path
 
@@ -76,22 +75,26 @@ CELL = 50
 #: no data): a grid cell at least half of them is not a cell.
 NOT_TERRAIN = (6, 7, 8, 255)
 N8 = [(dx, dy) for dx in (-1, 0, 1) for dy in (-1, 0, 1) if dx or dy]
-_NAME = re.compile(r"ms_(\d+_\d+)_x(\d+)_y(\d+)_s\d+")
 RULES = [("none", 0.0), ("plain", 0.5), ("plain", 1.0), ("low-confidence", 1.0), ("confidence-weighted", 0.5),
          ("confidence-weighted", 1.0)]
 WAYS = ("all test cells, labelled neighbours", "scene test cells, labelled neighbours",
         "scene test cells, scene neighbours")
 
 
-def cell_positions(files) -> list[tuple[str, int, int]]:
-    """``(scene, x, y)`` of each cell file ``ms_<scene>_x<X>_y<Y>_s50.png``."""
-    out = []
-    for f in files:
-        m = _NAME.search(f)
-        if m is None:
-            raise ValueError(f"{f}: expected a cell name ms_<sol>_<n>_x<X>_y<Y>_s<size>.png")
-        out.append((m.group(1), int(m.group(2)), int(m.group(3))))
-    return out
+def cell_positions(folder: CellFolder) -> list[tuple[str, int, int]]:
+    """``(scene, x, y)`` of each cell of ``folder``, from its manifest's
+    ``scene``, ``x`` and ``y`` columns (:attr:`CellFolder.meta`)."""
+    missing = [c for c in ("scene", "x", "y") if c not in folder.meta]
+    if missing:
+        raise ValueError(f"{folder.root}: the manifest has no {', '.join(missing)} column(s); the grid positions "
+                         "of the cells come from scene, x and y")
+    return [(s, int(x), int(y)) for s, x, y in zip(folder.meta["scene"], folder.meta["x"], folder.meta["y"])]
+
+
+def grid_neighbours(at: dict, positions) -> list[list]:
+    """For each ``(scene, x, y)`` of ``positions``, the values of ``at`` (keyed
+    by position) at its 8 grid neighbours that ``at`` holds."""
+    return [[at[q] for q in ((s, x + CELL * dx, y + CELL * dy) for dx, dy in N8) if q in at] for s, x, y in positions]
 
 
 def scene_grid(scenes_dir: Path, scene: str) -> tuple[list[tuple[str, int, int]], torch.Tensor]:
@@ -172,13 +175,14 @@ def score(fold_files, pos, members) -> dict | None:
         y, te = z["labels"], z["test_index"]
         p = np.mean([z[f"test_{m}"] for m in members], axis=0)
         g = np.mean([z[f"grid_{m}"] for m in members], axis=0) if len(z["grid_keys"]) else np.zeros((0, len(CLASSES)))
-        grid = {tuple(k.split("|")[:1]) + tuple(int(v) for v in k.split("|")[1:]): i for i, k in enumerate(z["grid_keys"])}
-        lab = {pos[j]: i for i, j in enumerate(te)}
-        nb_lab = [[lab[(s, x + CELL * dx, y0 + CELL * dy)] for dx, dy in N8 if (s, x + CELL * dx, y0 + CELL * dy) in lab]
-                  for s, x, y0 in (pos[j] for j in te)]
-        in_scene = np.array([pos[j] in grid for j in te], dtype=bool)
-        nb_grid = [[grid[(s, x + CELL * dx, y0 + CELL * dy)] for dx, dy in N8 if (s, x + CELL * dx, y0 + CELL * dy) in grid]
-                   for s, x, y0 in (pos[j] for j in te)]
+        grid = {}
+        for i, key in enumerate(z["grid_keys"]):
+            scene, x, y0 = key.split("|")
+            grid[(scene, int(x), int(y0))] = i
+        test_pos = [pos[j] for j in te]
+        nb_lab = grid_neighbours({q: i for i, q in enumerate(test_pos)}, test_pos)
+        nb_grid = grid_neighbours(grid, test_pos)
+        in_scene = np.array([q in grid for q in test_pos], dtype=bool)
         n_scene += int(in_scene.sum())
         for rule, w in RULES:
             label = rule if rule == "none" else f"{rule}, w = {w:g}"
@@ -193,20 +197,15 @@ def score(fold_files, pos, members) -> dict | None:
 
 
 MEMBER_SETS = [("knn_it_hog",), ("svm_hog",), ("cnn_tta",), ("cnn_tta", "svm_hog"), ("cnn_tta", "knn_it_hog")]
-LABELS = {"knn_it_hog": "k-NN+IT(hog)", "svm_hog": "SVM(hog)", "cnn_tta": "CNN TTA"}
 
 
 def neighbour_agreement(pos, labels) -> dict:
     """How often two labelled grid neighbours share their label in the cell set."""
-    at = {p: int(l) for p, l in zip(pos, labels)}
-    same = diff = 0
-    for (s, x, y), l in at.items():
-        for dx, dy in N8:
-            o = at.get((s, x + CELL * dx, y + CELL * dy))
-            if o is not None:
-                same += o == l
-                diff += o != l
-    return {"pairs": same + diff, "same_label": same / max(same + diff, 1)}
+    labels = [int(v) for v in labels]
+    nbs = grid_neighbours(dict(zip(pos, labels)), pos)
+    same = sum(o == l for l, nb in zip(labels, nbs) for o in nb)
+    pairs = sum(len(nb) for nb in nbs)
+    return {"pairs": pairs, "same_label": same / max(pairs, 1)}
 
 
 PROTOCOLS = {"sol-range": "leave-sol-range-out CV, 5 folds",
@@ -238,7 +237,7 @@ def write_report(results: dict, info: dict, md: Path) -> None:
             r = res.get("+".join(members))
             if r is None:
                 continue
-            lines += [f"### {' + '.join(cnn if m == 'cnn_tta' else LABELS[m] for m in members)} ({proto})", "",
+            lines += [f"### {' + '.join(cnn if m == 'cnn_tta' else ens.LABELS[m] for m in members)} ({proto})", "",
                       "| smoothing | " + " | ".join(WAYS) + " |", "|---|---|---|---|"]
             for label in r[WAYS[0]]:
                 mark = " (fixed in advance)" if proto == "sol" and label == PREREGISTERED else ""
@@ -265,8 +264,9 @@ def main(argv=None) -> int:
     seeds = [int(s) for s in args.cnn_seeds.split(",") if s.strip()]
     torch.set_num_threads(args.threads)
     data, cache, out = Path(args.data), Path(args.cache), Path(args.out)
-    cells = LabelledCells.from_folder(CellFolder(str(data / "cells"), classes=CLASSES))
-    pos = cell_positions(cells.files)
+    folder = CellFolder(str(data / "cells"), classes=CLASSES)
+    cells = LabelledCells.from_folder(folder)
+    pos = cell_positions(folder)
     results, n_scene, first = {}, {}, None
     for proto in protocols:
         pairs, _ = ens.folds(cells, proto)

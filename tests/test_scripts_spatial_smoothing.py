@@ -3,6 +3,7 @@
 import importlib.util
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -48,11 +49,14 @@ def test_confidence_weighted_ignores_uniform_neighbours(ss):
 
 
 def test_positions_and_neighbour_agreement(ss):
-    pos = ss.cell_positions(["sand/ms_122_1_x0050_y0200_s50.png", "sand/ms_122_1_x0100_y0250_s50.png",
-                             "gravel/ms_122_1_x0150_y0200_s50.png", "bedrock/ms_137_1_x0100_y0200_s50.png"])
+    folder = SimpleNamespace(root=Path("cells"), meta={"scene": ["122_1", "122_1", "122_1", "137_1"],
+                                                       "x": ["50", "100", "150", "100"],
+                                                       "y": ["200", "250", "200", "200"]})
+    pos = ss.cell_positions(folder)
     assert pos[0] == ("122_1", 50, 200) and pos[3] == ("137_1", 100, 200)
     # 0-1 diagonal neighbours (same label), 1-2 diagonal (different), 0-2 two apart, 3 another scene
     agree = ss.neighbour_agreement(pos, [0, 0, 2, 1])
     assert agree == {"pairs": 4, "same_label": 0.5}
-    with pytest.raises(ValueError, match="x.png"):
-        ss.cell_positions(["x.png"])
+    assert ss.grid_neighbours({q: i for i, q in enumerate(pos)}, pos) == [[1], [0, 2], [1], []]
+    with pytest.raises(ValueError, match="cells: the manifest has no x, y column"):
+        ss.cell_positions(SimpleNamespace(root=Path("cells"), meta={"scene": ["122_1"]}))
