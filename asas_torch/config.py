@@ -115,9 +115,10 @@ class DescriptorConfig:
     #: were built without it (False).
     hog_mirror: bool = True
     #: Convolution path for the filter banks: "auto" picks the fastest
-    #: measured path (GIST: separable Gabor rows/columns; MR8: FFT), or force
-    #: one ("separable" applies to GIST only).
-    conv: Literal["auto", "direct", "fft", "separable"] = "auto"
+    #: measured path (GIST: the banded CPU kernel of the separable Gabor
+    #: rows/columns, their GEMM form off the CPU; MR8: FFT), or force one
+    #: ("separable" and "banded" apply to GIST only).
+    conv: Literal["auto", "direct", "fft", "separable", "banded"] = "auto"
     #: Lloyd iterations (at most) for the texton k-means.
     kmeans_iters: int = 100
     #: The parts of a "fused" descriptor (ignored by the others).

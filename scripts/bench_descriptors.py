@@ -12,8 +12,8 @@ descriptor and reports peak RSS (memory bounded by the chunk, not the
 archive); every row also gives the achieved GFLOP/s and the fraction of the
 machine's ceiling that bounds the stage (GEMM peak and memory bandwidth
 measured in the same run, cost model in ``scripts/ceiling.py``, as on
-``docs/performance.md``); ``--conv-sweep`` times direct / FFT / separable Gabor paths per
-scale (the measurement behind ``conv="auto"``).
+``docs/performance.md``); ``--conv-sweep`` times direct / FFT / separable / banded Gabor
+paths per scale (the measurement behind ``conv="auto"``).
 
 Usage:
     python scripts/bench_descriptors.py --quick            # < 1 minute
@@ -42,6 +42,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 import numpy as np  # noqa: E402
+
+from asas_torch.machine import cpu_name  # noqa: E402
 
 from ceiling import descriptor_cost, measure_ceilings_apart, roof_fraction  # noqa: E402
 
@@ -286,7 +288,7 @@ def run_conv_sweep(n: int, cell_size: int) -> list[dict]:
     for s in (1.0, 2.0, 4.0, 6.0):
         sc = _GaborScale(gabor_bank([s], 8, "2sigma")[0])
         row = {"sigma": s, "kernel": sc.side}
-        for path in ("direct", "fft", "separable"):
+        for path in ("direct", "fft", "separable", "banded"):
             _gabor_mean_magnitude(x[:8], sc, path)
             best = float("inf")
             for _ in range(2):
@@ -349,7 +351,7 @@ def main(argv=None) -> int:
     load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
     env = {
         "python": platform.python_version(), "torch": torch.__version__, "cpu_count": os.cpu_count(),
-        "threads": threads, "load_avg_1m": load[0], "machine": platform.machine(), "quick": quick,
+        "threads": threads, "load_avg_1m": load[0], "machine": platform.machine(), "cpu": cpu_name(), "quick": quick,
     }
 
     ours = {n: spawn_worker(n, args, per_desc_cells[n]) for n in names}
@@ -380,7 +382,8 @@ def main(argv=None) -> int:
 
     result = {"env": env, "descriptors": rows}
     print(f"# Descriptor benchmark ({'quick' if quick else 'full'})\n")
-    print(f"torch {env['torch']}, {threads} threads of {env['cpu_count']} cores, load average (1 min) {load[0]:.2f}, "
+    print(f"{env['cpu']}; torch {env['torch']}, {threads} threads of {env['cpu_count']} cores, "
+          f"load average (1 min) {load[0]:.2f}, "
           f"{args.cell_size}x{args.cell_size} cells, chunks of {args.chunk_size}, descriptor config: "
           + (", ".join(f"{k}={v}" for k, v in overrides.items()) or "the defaults") + "\n")
     print("| descriptor | cells | batched cells/s | peer loop cells/s | ratio | fftconvolve loop cells/s | ratio | peak RSS MB | ops/cell (3.4.2 method) | flops/cell (as run, est.) |")
@@ -416,9 +419,10 @@ def main(argv=None) -> int:
         sweep = run_conv_sweep(128 if quick else 1024, args.cell_size)
         result["conv_sweep"] = sweep
         print("\n## Gabor conv paths (cells per CPU-second, one scale of 8 orientations)\n")
-        print("| sigma | kernel | direct | fft | separable |\n|---:|---:|---:|---:|---:|")
+        print("| sigma | kernel | direct | fft | separable | banded |\n|---:|---:|---:|---:|---:|---:|")
         for r in sweep:
-            print(f"| {r['sigma']:g} | {r['kernel']}x{r['kernel']} | {_fmt(r['direct'])} | {_fmt(r['fft'])} | {_fmt(r['separable'])} |")
+            print(f"| {r['sigma']:g} | {r['kernel']}x{r['kernel']} | {_fmt(r['direct'])} | {_fmt(r['fft'])} "
+                  f"| {_fmt(r['separable'])} | {_fmt(r.get('banded'))} |")
 
     ceil = measure_ceilings_apart(quick)
     env.update(peak_gflops=ceil["peak"] / 1e9, bandwidth_gbs=ceil["bandwidth"] / 1e9)

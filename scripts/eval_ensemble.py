@@ -60,6 +60,7 @@ from asas_torch.classify.thresholding import THESIS_JPL_THRESHOLD  # noqa: E402
 from asas_torch.config import ClassifierConfig  # noqa: E402
 from asas_torch.data.cells import LabelledCells  # noqa: E402
 from asas_torch.data.dataset import CellFolder  # noqa: E402
+from asas_torch.machine import cpu_name  # noqa: E402
 
 CLASSES = cnn_variants.CLASSES
 PROTOCOLS = ("sol-range", "sol")
@@ -382,24 +383,6 @@ def conclusion(results: dict, oracles: dict) -> str:
                     f"it either: {_pct(o['average'])} % (minimum {_pct(o['minimum'])} %)"
                     + ("." if ok else ", so no tuned weighting of these members can close the gap."))
     return " ".join(text)
-
-
-def cpu_name() -> str:
-    """The CPU (Linux ``/proc/cpuinfo``: model name, family and model, the
-    widest vector extension; else ``platform``): CNN trainings are
-    reproducible bit for bit on one kind of CPU only."""
-    import platform
-
-    try:
-        info = {}
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            key, _, value = line.partition(":")
-            info.setdefault(key.strip(), value.strip())
-        flags = info.get("flags", "").split()
-        vec = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
-        return f"{info['model name']} (family {info.get('cpu family', '?')}, model {info.get('model', '?')}), {vec}"
-    except (OSError, KeyError):
-        return platform.processor() or platform.machine()
 
 
 def write_report(results: dict, protos: dict, rates: dict, oracles: dict, overlaps: dict, md_path: Path, command: str,

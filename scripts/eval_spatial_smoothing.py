@@ -68,6 +68,7 @@ from asas_torch.classify.metrics import confusion_matrix, summarize  # noqa: E40
 from asas_torch.data.cells import LabelledCells  # noqa: E402
 from asas_torch.data.dataset import CellFolder  # noqa: E402
 from asas_torch.data.scenes import load_scene  # noqa: E402
+from asas_torch.machine import cpu_name  # noqa: E402
 
 CLASSES = ens.CLASSES
 CELL = 50
@@ -159,7 +160,7 @@ def run_fold(cells: LabelledCells, te, scenes_dir: Path, pos, path: Path, seeds)
     both = torch.cat([cells.cells[torch.as_tensor(te)], *crops])
     probs = _predict(train, both, seeds)
     np.savez(path, labels=np.asarray(cells.labels[torch.as_tensor(te)]), test_index=np.asarray(te), seeds=np.asarray(seeds),
-             machine=np.asarray(ens.cpu_name()),
+             machine=np.asarray(cpu_name()),
              grid_keys=np.array([f"{s}|{x}|{y}" for s, x, y in keys]),
              **{f"test_{m}": p[:n_te] for m, p in probs.items()}, **{f"grid_{m}": p[n_te:] for m, p in probs.items()})
 

@@ -71,7 +71,7 @@ class TestGISTReference:
             ref = ref_gist(c, **kw)
             assert rel_err(ours[i] / ours[i].sum(), ref / ref.sum()) < 1e-4
 
-    @pytest.mark.parametrize("conv", ["direct", "fft", "separable"])
+    @pytest.mark.parametrize("conv", ["direct", "fft", "separable", "banded"])
     def test_conv_paths_agree(self, conv):
         x = torch.from_numpy(textured_cells(3, seed=2)).float()[:, None]
         auto = gist(x, ri="none").numpy()
@@ -146,6 +146,62 @@ class TestGISTKernel:
         for i, c in enumerate(cells):
             ref = ref_gist(c)
             assert rel_err(ours[i] / ours[i].sum(), ref / ref.sum()) < 1e-4
+
+
+class TestGISTBandedKernel:
+    """The banded CPU kernel (``conv="auto"`` on the CPU) filters each cell
+    itself: equal to scipy.ndimage's mirror-border correlation, per
+    orientation, in float64."""
+
+    @pytest.mark.parametrize("n", [8, 5, 6, 2, 1])
+    @pytest.mark.parametrize("size", [(50, 50), (25, 31), (40, 27)])
+    def test_equals_ndimage_float64(self, n, size):
+        cells = textured_cells(3, size=max(size), seed=n)[:, : size[0], : size[1]]
+        for sigma in (1.0, 4.0):
+            if 2 * math.ceil(3 * sigma) + 1 > min(size):
+                continue
+            ours = gist(torch.from_numpy(cells)[:, None], scales=(sigma,), n_orientations=n, ri="none",
+                        conv="banded")
+            assert ours.dtype == torch.float64
+            for i, c in enumerate(cells):
+                ref = [np.abs(ndi.correlate(c, k.real, mode="mirror") + 1j * ndi.correlate(c, k.imag, mode="mirror"))
+                       .mean() for k in gabor_bank((sigma,), n, "2sigma")[0]]
+                np.testing.assert_allclose(ours[i].numpy(), ref, rtol=1e-12)
+
+    def test_float32_and_threads(self):
+        # 64 cells take the parallel kernel on 2 threads, 8 the serial one;
+        # float32 computes in float32 and stays within its rounding.
+        x = torch.from_numpy(textured_cells(64, size=50, seed=9))[:, None]
+        ref = gist(x, ri="none", conv="direct")
+        threads = torch.get_num_threads()
+        try:
+            torch.set_num_threads(2)
+            many = gist(x.float(), ri="none", conv="banded")
+            torch.set_num_threads(1)
+            few = gist(x[:8].float(), ri="none", conv="banded")
+        finally:
+            torch.set_num_threads(threads)
+        assert many.dtype == torch.float32
+        assert rel_err(many.double().numpy(), ref.numpy()) < 1e-5
+        torch.testing.assert_close(few, many[:8], rtol=1e-6, atol=0)
+
+    def test_auto_takes_it_on_cpu_only(self):
+        import importlib
+
+        G = importlib.import_module("asas_torch.descriptors.gist")
+        assert G._path("auto", fused=True) == "banded" and G._path("auto", fused=False) == "separable"
+        x = torch.rand(2, 1, 30, 30, requires_grad=True)
+        out = gist(x)  # autograd: the separable GEMMs, differentiable
+        out.sum().backward()
+        assert x.grad is not None and torch.isfinite(x.grad).all()
+        with pytest.raises(ValueError, match="banded"):
+            gist(x, conv="banded")
+
+    def test_nan_pixel_spoils_only_its_cell(self):
+        x = torch.rand(3, 1, 50, 50)
+        x[1, 0, 20, 30] = float("nan")
+        out = GIST()._describe(x)  # past the module's input check: the kernel's own behaviour
+        assert torch.isnan(out[1]).all() and torch.isfinite(out[[0, 2]]).all()
 
 
 class TestGISTInvariance:

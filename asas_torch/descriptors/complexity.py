@@ -72,12 +72,20 @@ def implemented_ops(descriptor, cell_size: int = 50) -> int:
         total = 0.0
         for s in descriptor._bank:
             k = s.kernels.shape[0]
-            path = _path(s.side, descriptor.conv)
-            if path == "direct":
+            path = _path(descriptor.conv)
+            col0_real, last_real = s.real_factors()  # zero products skipped
+            if path == "banded":  # per row: the padded columns, then the outputs, each kernel's taps only
+                u = k // 2 + 1
+                lanes = 8  # rows rounded up to whole vectors (kernels.gabor._LANES)
+                we = -(-n // lanes) * lanes
+                wpe = -(-(we + 2 * s.radius) // lanes) * lanes
+                col = (2 * u - col0_real) * n * wpe * s.side
+                row = (4 * u - 2 * col0_real - 2 * last_real) * n * we * s.side
+                total += 2 * (col + row) + 10 * k * n * n
+            elif path == "direct":
                 total += 2 * 2 * k * n * n * s.side**2  # real + imaginary, multiply-add
             elif path == "separable":
                 u = k // 2 + 1  # unique orientations (theta, pi - theta share)
-                col0_real, last_real = s.real_factors()  # zero products skipped
                 # column pass (real cell, complex kernel), then row pass (complex x complex)
                 col = (2 * u - col0_real) * n**3
                 row = (4 * u - 2 * col0_real - 2 * last_real) * n**3

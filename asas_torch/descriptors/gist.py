@@ -22,7 +22,7 @@ from .rotation import RI_MODES, rotate_invariant
 __all__ = ["GIST", "gist", "WAVELENGTHS", "CONV_MODES"]
 
 WAVELENGTHS = ("4", "8", "16", "2sigma", "4sigma")
-CONV_MODES = ("auto", "direct", "fft", "separable")
+CONV_MODES = ("auto", "direct", "fft", "separable", "banded")
 #: Bytes of temporaries per sub-batch (keeps memory bounded and the working
 #: set near the caches).
 _BUDGET = 12 * 2**20
@@ -33,15 +33,23 @@ _BUDGET = 12 * 2**20
 _SEPARABLE_BUDGET = 4 * 2**20
 
 
-def _path(kernel_side: int, conv: str) -> str:
-    # "auto": the separable GEMM form at every scale. Measured in CPU time per
-    # cell, one thread, 50x50 cells, 8 orientations, alternating in one
-    # process: 7x7 kernels separable 104 us against 159 us for one conv2d
-    # (before the separable path was blocked to the L2 cache and skipped its
-    # zero products, conv2d won at 7x7); 13x13 to 37x37 separable 83-93 us.
-    # scripts/bench_descriptors.py --conv-sweep reruns the per-scale sweep.
+def _path(conv: str, fused: bool = True) -> str:
+    """The path ``conv`` takes; ``fused``: the cells take the CPU kernels
+    (:func:`~asas_torch.kernels.fused_cpu`).
+
+    "auto": the banded CPU kernel where the cells take the fused kernels,
+    the separable GEMM form elsewhere (other devices, autograd). Measured on
+    2 cores (AMD EPYC, AVX2), 2,048 cells of 50x50, alternating in one
+    process: banded 3,500-4,300 cells/s against separable 2,000-2,300 (one
+    thread about equal, 1,800-2,100 each: the kernel does a third of the
+    GEMMs' multiply-adds at a third of their rate, and scales over the cores
+    where the GEMMs gain 1.2-1.35x). Before it, the separable form won at
+    every scale (7x7 kernels 104 us per cell and scale against 159 us for
+    one conv2d; 13x13 to 37x37 83-93 us). ``scripts/bench_descriptors.py
+    --conv-sweep`` reruns the per-scale sweep.
+    """
     if conv == "auto":
-        return "separable"
+        return "banded" if fused else "separable"
     return conv
 
 
@@ -239,7 +247,15 @@ def _gabor_mean_magnitude(cells: torch.Tensor, scale: _GaborScale, conv: str) ->
     """``(B, 1, h, w)`` -> ``(B, n_orientations)`` mean |response|."""
     n = scale.kernels.shape[0]
     h, w = cells.shape[-2:]
-    path = _path(scale.side, conv)
+    path = _path(conv, fused_cpu(cells))
+    if path == "banded":
+        if not fused_cpu(cells):
+            raise ValueError("conv='banded' is the CPU kernel (no autograd); use 'separable' or 'auto' for "
+                             f"cells on {cells.device} or tracked by autograd")
+        from asas_torch.kernels import gabor_banded_mean_magnitudes
+
+        u = n // 2 + 1
+        return gabor_banded_mean_magnitudes(cells, scale.col[:u], scale.row[:u], n, *scale.real_factors())
     if path == "direct":  # the reference: kornia's filter2d
         weight = scale.weight(cells.device, cells.dtype)
         parts = []
@@ -284,10 +300,12 @@ def gist(
         wavelength: "4", "8", "16", "2sigma" or "4sigma".
         ri: "none", "local" or "global".
         window: kernel window in multiples of sigma (6).
-        conv: "auto" (the fastest measured: "separable" at every scale),
-            "direct" (the reference: ``kornia.filters.filter2d``), "fft" or
-            "separable" (column then row pass as matrix products, exact for
-            the isotropic Gabor).
+        conv: "auto" (the fastest measured: "banded" on the CPU without
+            autograd, "separable" elsewhere), "direct" (the reference:
+            ``kornia.filters.filter2d``), "fft", "separable" (column then
+            row pass as matrix products, exact for the isotropic Gabor) or
+            "banded" (the same two passes per cell, only each kernel's taps,
+            in a compiled CPU kernel).
 
     Returns:
         ``(B, len(scales) * n_orientations)``.

@@ -12,7 +12,8 @@ the tests check the kernels against them (docs/descriptors.md).
 - :func:`hog_histograms`: HOG gradients, magnitudes and binning (:func:`hog_histograms_separable`:
   with both passes of the resize, banded); :func:`hog_finish`: constant cells, rotational invariance and
   mirror symmetry.
-- :func:`gabor_mean_magnitudes`: GIST's recombination of separable Gabor responses.
+- :func:`gabor_banded_mean_magnitudes`: GIST's filtering and mean magnitudes, one scale, per cell;
+  :func:`gabor_mean_magnitudes`: GIST's recombination of the separable GEMM path's Gabor responses.
 - :func:`mr8_texton_histograms`: MR8 maxima, nearest texton and counts (:func:`mr8_mirror_histograms`:
   the same from transforms over the cell's mirror period, each read at four mirrored positions).
 - :func:`smallest_k_update`: the exact running top-k of the k-NN, one distance tile at a time.
@@ -23,7 +24,8 @@ from __future__ import annotations
 import torch
 
 __all__ = ["fused_cpu", "hog_histograms", "hog_histograms_separable", "banded_rows_apply", "hog_finish",
-           "gabor_mean_magnitudes", "mr8_texton_histograms", "mr8_mirror_histograms", "smallest_k_update"]
+           "gabor_mean_magnitudes", "gabor_banded_mean_magnitudes", "mr8_texton_histograms", "mr8_mirror_histograms",
+           "smallest_k_update"]
 
 
 def fused_cpu(t: torch.Tensor) -> bool:
@@ -39,6 +41,7 @@ _HOMES = {
     "banded_rows_apply": "hog",
     "hog_finish": "hog",
     "gabor_mean_magnitudes": "gabor",
+    "gabor_banded_mean_magnitudes": "gabor",
     "mr8_texton_histograms": "textons",
     "mr8_mirror_histograms": "textons",
     "smallest_k_update": "select",
