@@ -185,11 +185,13 @@ class TestGISTBandedKernel:
         assert rel_err(many.double().numpy(), ref.numpy()) < 1e-5
         torch.testing.assert_close(few, many[:8], rtol=1e-6, atol=0)
 
-    def test_auto_takes_it_on_cpu_only(self):
+    def test_auto_takes_it_on_cpu_for_small_kernels(self):
         import importlib
 
         G = importlib.import_module("asas_torch.descriptors.gist")
-        assert G._path("auto", fused=True) == "banded" and G._path("auto", fused=False) == "separable"
+        assert G._path("auto", 25, 50, fused=True) == "banded"
+        assert G._path("auto", 25, 50, fused=False) == "separable"
+        assert G._path("auto", 37, 50, fused=True) == "separable"  # sigma 6 in a 50-px cell: the GEMMs win
         x = torch.rand(2, 1, 30, 30, requires_grad=True)
         out = gist(x)  # autograd: the separable GEMMs, differentiable
         out.sum().backward()

@@ -72,7 +72,7 @@ def implemented_ops(descriptor, cell_size: int = 50) -> int:
         total = 0.0
         for s in descriptor._bank:
             k = s.kernels.shape[0]
-            path = _path(descriptor.conv)
+            path = _path(descriptor.conv, s.side, n)
             col0_real, last_real = s.real_factors()  # zero products skipped
             if path == "banded":  # per row: the padded columns, then the outputs, each kernel's taps only
                 u = k // 2 + 1

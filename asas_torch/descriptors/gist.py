@@ -33,23 +33,27 @@ _BUDGET = 12 * 2**20
 _SEPARABLE_BUDGET = 4 * 2**20
 
 
-def _path(conv: str, fused: bool = True) -> str:
-    """The path ``conv`` takes; ``fused``: the cells take the CPU kernels
-    (:func:`~asas_torch.kernels.fused_cpu`).
+def _path(conv: str, kernel_side: int, cell_side: int, fused: bool = True) -> str:
+    """The path ``conv`` takes for one scale; ``fused``: the cells take the
+    CPU kernels (:func:`~asas_torch.kernels.fused_cpu`).
 
-    "auto": the banded CPU kernel where the cells take the fused kernels,
-    the separable GEMM form elsewhere (other devices, autograd). Measured on
-    2 cores (AMD EPYC, AVX2), 2,048 cells of 50x50, alternating in one
-    process: banded 3,500-4,300 cells/s against separable 2,000-2,300 (one
-    thread about equal, 1,800-2,100 each: the kernel does a third of the
-    GEMMs' multiply-adds at a third of their rate, and scales over the cores
-    where the GEMMs gain 1.2-1.35x). Before it, the separable form won at
-    every scale (7x7 kernels 104 us per cell and scale against 159 us for
-    one conv2d; 13x13 to 37x37 83-93 us). ``scripts/bench_descriptors.py
-    --conv-sweep`` reruns the per-scale sweep.
+    "auto": the banded CPU kernel where the cells take the fused kernels and
+    the kernel is at most half the cell's (smaller) side, else the separable
+    GEMM form (other devices, autograd, kernels near the cell's size: the
+    banded kernel's work grows with the taps, the GEMMs' with the cell).
+    Measured on 2 cores (AMD EPYC, AVX2), 50x50 cells, alternating in one
+    process: at the default sigmas 1, 2, 4 (7 to 25 taps) banded 3,505-4,909
+    cells/s against separable 2,592-3,389 (100,000 cells, five runs; one
+    thread about equal: the kernel does 40 % of the GEMMs' multiply-adds at
+    about a third of their rate, and scales over the cores where the GEMMs
+    gain 1.2-1.35x); at sigma 6 alone (37 taps) separable 6,935-9,489
+    against banded 4,448-7,349 (4,096 cells, four alternations). Before the
+    banded kernel, separable won at every scale (7x7 kernels 104 us per cell
+    and scale against 159 us for one conv2d; 13x13 to 37x37 83-93 us).
+    ``scripts/bench_descriptors.py --conv-sweep`` reruns the per-scale sweep.
     """
     if conv == "auto":
-        return "banded" if fused else "separable"
+        return "banded" if fused and 2 * kernel_side <= cell_side else "separable"
     return conv
 
 
@@ -247,7 +251,7 @@ def _gabor_mean_magnitude(cells: torch.Tensor, scale: _GaborScale, conv: str) ->
     """``(B, 1, h, w)`` -> ``(B, n_orientations)`` mean |response|."""
     n = scale.kernels.shape[0]
     h, w = cells.shape[-2:]
-    path = _path(conv, fused_cpu(cells))
+    path = _path(conv, scale.side, min(h, w), fused_cpu(cells))
     if path == "banded":
         if not fused_cpu(cells):
             raise ValueError("conv='banded' is the CPU kernel (no autograd); use 'separable' or 'auto' for "
@@ -301,7 +305,8 @@ def gist(
         ri: "none", "local" or "global".
         window: kernel window in multiples of sigma (6).
         conv: "auto" (the fastest measured: "banded" on the CPU without
-            autograd, "separable" elsewhere), "direct" (the reference:
+            autograd for kernels up to half the cell's side, "separable"
+            elsewhere), "direct" (the reference:
             ``kornia.filters.filter2d``), "fft", "separable" (column then
             row pass as matrix products, exact for the isotropic Gabor) or
             "banded" (the same two passes per cell, only each kernel's taps,

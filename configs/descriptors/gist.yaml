@@ -5,5 +5,5 @@ n_orientations: 8             # 0, 22.5, ..., 157.5 deg
 wavelength: 2sigma            # 4 | 8 | 16 | 2sigma | 4sigma (tables 3-7)
 window: 6.0                   # kernel side about window * sigma (odd)
 ri: local                     # none | local | global (tables 3-7)
-conv: auto                    # auto (banded on the CPU, separable elsewhere) | direct (kornia filter2d) | fft | separable | banded
+conv: auto                    # auto (banded on the CPU for kernels up to half the cell, else separable) | direct (kornia filter2d) | fft | separable | banded
 chunk_size: 2048
