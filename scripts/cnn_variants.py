@@ -62,6 +62,7 @@ VARIANTS = {
     "energy+cell": {"arch": "energy", "input_norm": "cell"},
     "energy+cell+mean": {"arch": "energy", "input_norm": "cell+mean"},
     "cell+scale": {"input_norm": "cell", "augment": ("flip", "rot90", "photometric", "scale")},
+    "cell+mixup0.2": {"input_norm": "cell", "mixup": 0.2},
 }
 PROTOCOLS = ("sol", "sol-range")
 

@@ -122,6 +122,7 @@ def test_tta_is_the_mean_softmax_over_the_eight_symmetries():
     ("input_norm", "image", r"input_norm: 'image' is not one of dataset, cell, cell\+mean"),
     ("dropout", 1.0, r"dropout must be in \[0, 1\), got 1.0"),
     ("label_smoothing", -0.1, r"label_smoothing must be in \[0, 1\), got -0.1"),
+    ("mixup", -0.2, r"mixup must be >= 0 \(0: off\), got -0.2"),
     ("arch", "vit", r"arch: 'vit' is not one of resnet, energy"),
 ])
 def test_bad_options_are_named(field, value, message):
@@ -134,6 +135,10 @@ def test_label_smoothing_changes_training_and_strong_photometric_stays_in_range(
     a = CNNClassifier(epochs=1, width=4, seed=0).fit(x, y).predict_proba(x)
     b = CNNClassifier(epochs=1, width=4, seed=0, label_smoothing=0.2).fit(x, y).predict_proba(x)
     assert not torch.equal(a, b)
+    # mixup: another training, reproducible from the seed
+    m1 = CNNClassifier(epochs=1, width=4, seed=0, mixup=0.2).fit(x, y).predict_proba(x)
+    m2 = CNNClassifier(epochs=1, width=4, seed=0, mixup=0.2).fit(x, y).predict_proba(x)
+    assert not torch.equal(a, m1) and torch.equal(m1, m2)
     torch.manual_seed(0)
     cells = torch.rand(64, 1, 50, 50)
     strong = build_augmentation(("photometric_strong",))(cells)
@@ -302,10 +307,10 @@ def test_checkpoint_round_trip(fitted, synthetic, tmp_path):
 
 
 def test_checkpoint_keeps_the_input_norm_and_tta(synthetic, tmp_path):
-    clf = CNNClassifier(epochs=1, width=4, seed=0, input_norm="cell+mean", tta=True, label_smoothing=0.1).fit(
-        synthetic.cells, synthetic.labels, 3)
+    clf = CNNClassifier(epochs=1, width=4, seed=0, input_norm="cell+mean", tta=True, label_smoothing=0.1,
+                        mixup=0.4).fit(synthetic.cells, synthetic.labels, 3)
     loaded = CNNClassifier.load(clf.save(tmp_path / "cell.ckpt"))
-    assert (loaded.input_norm, loaded.tta, loaded.label_smoothing) == ("cell+mean", True, 0.1)
+    assert (loaded.input_norm, loaded.tta, loaded.label_smoothing, loaded.mixup) == ("cell+mean", True, 0.1, 0.4)
     assert torch.equal(loaded.predict_proba(synthetic.cells), clf.predict_proba(synthetic.cells))
 
 
@@ -316,10 +321,10 @@ def test_checkpoint_from_before_the_input_norm_loads_as_it_was_trained(synthetic
         synthetic.cells, synthetic.labels, 3)
     payload = load_checked(old.save(tmp_path / "new.ckpt"), "CNN checkpoint")
     payload.pop("content_sha256", None)
-    for key in ("input_norm", "dropout", "label_smoothing", "tta", "arch"):
+    for key in ("input_norm", "dropout", "label_smoothing", "tta", "arch", "mixup"):
         del payload["params"][key]  # what a checkpoint written before them holds
     loaded = CNNClassifier.load(save_checked(payload, tmp_path / "old.ckpt", "CNN checkpoint"))
-    assert (loaded.input_norm, loaded.tta, loaded.arch) == ("dataset", False, "resnet")
+    assert (loaded.input_norm, loaded.tta, loaded.arch, loaded.mixup) == ("dataset", False, "resnet", 0.0)
     assert torch.equal(loaded.predict_proba(synthetic.cells), old.predict_proba(synthetic.cells))
 
 

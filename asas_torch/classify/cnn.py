@@ -108,6 +108,10 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
             with log-energy pooling, :class:`TextureEnergyNet`).
         tta: :meth:`predict_proba` averages the softmax over the 8 symmetries
             of the square (flips x quarter turns; 8x the inference cost).
+        mixup: the Beta(mixup, mixup) concentration of mixup (Zhang et al.
+            2018: each training cell blended with another cell of its
+            batch, the loss blended alike; one draw per batch, seeded);
+            0: off (the default).
 
     Example:
         >>> cells = torch.rand(64, 1, 32, 32); labels = torch.arange(64) % 2
@@ -135,6 +139,7 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
         label_smoothing: float = 0.0,
         tta: bool = False,
         arch: str = "resnet",
+        mixup: float = 0.0,
     ):
         self.epochs = epochs
         self.batch_size = batch_size
@@ -153,6 +158,7 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
         self.label_smoothing = label_smoothing
         self.tta = tta
         self.arch = arch
+        self.mixup = mixup
 
     def fit(self, cells: torch.Tensor, labels, n_classes: int | None = None, groups: Sequence | None = None,
             classes: Sequence[str] | None = None, preprocess_config: dict | None = None,
@@ -182,6 +188,8 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if not 0 <= self.label_smoothing < 1:
             raise ValueError(f"label_smoothing must be in [0, 1), got {self.label_smoothing}")
+        if not 0 <= self.mixup:
+            raise ValueError(f"mixup must be >= 0 (0: off), got {self.mixup}")
         cells = check_cells(cells)
         labels = torch.as_tensor(np.asarray(labels), dtype=torch.long)
         if labels.shape != (cells.shape[0],):
@@ -198,7 +206,7 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
             weight_decay=self.weight_decay, class_weight=self.class_weight, width=self.width, augment=self.augment,
             val_fraction=self.val_fraction, patience=self.patience, lr_patience=self.lr_patience, seed=self.seed,
             log_dir=self.log_dir, input_norm=self.input_norm, dropout=float(self.dropout),
-            label_smoothing=float(self.label_smoothing), arch=self.arch)
+            label_smoothing=float(self.label_smoothing), arch=self.arch, mixup=float(self.mixup))
         self.model_ = trained.model
         self._set_classes(n_classes, classes)
         self.cell_size_ = int(cells.shape[-1])
@@ -356,7 +364,8 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
                        "augment": list(self.augment), "val_fraction": float(self.val_fraction),
                        "patience": int(self.patience), "lr_patience": int(self.lr_patience), "seed": int(self.seed),
                        "input_norm": self.input_norm, "dropout": float(self.dropout),
-                       "label_smoothing": float(self.label_smoothing), "tta": bool(self.tta), "arch": self.arch},
+                       "label_smoothing": float(self.label_smoothing), "tta": bool(self.tta), "arch": self.arch,
+                       "mixup": float(self.mixup)},
             "training": {"best_epoch": self.best_epoch_, "epochs_run": self.epochs_run_,
                          "val_balanced_accuracy": self.val_score_, "n_val": self.n_val_},
             "provenance": dict(provenance or {}),
@@ -389,7 +398,7 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
                   val_fraction=p["val_fraction"], patience=p["patience"], lr_patience=p["lr_patience"],
                   seed=p["seed"], input_norm=p.get("input_norm", "dataset"), dropout=p.get("dropout", 0.2),
                   label_smoothing=p.get("label_smoothing", 0.0), tta=p.get("tta", False),
-                  arch=p.get("arch", "resnet"))
+                  arch=p.get("arch", "resnet"), mixup=p.get("mixup", 0.0))
         if clf.arch not in ARCHITECTURES:
             raise CheckpointError(f"{path}: CNN checkpoint arch {clf.arch!r} is not one of {', '.join(ARCHITECTURES)}")
         model = ARCHITECTURES[clf.arch](payload["n_classes"], width=payload["width"], dropout=clf.dropout,

@@ -61,7 +61,7 @@ def _balanced_accuracy(pred: torch.Tensor, y: torch.Tensor, n_classes: int) -> f
 
 def _lightning_module(model: TerrainCNN, augment: nn.Module, class_weight: torch.Tensor, lr: float,
                       weight_decay: float, n_classes: int, lr_patience: int, epochs: int, validate: bool,
-                      label_smoothing: float = 0.0):
+                      label_smoothing: float = 0.0, mixup: float = 0.0, seed: int = 0):
     import lightning as L
 
     class LitTerrainCNN(L.LightningModule):
@@ -74,12 +74,23 @@ def _lightning_module(model: TerrainCNN, augment: nn.Module, class_weight: torch
             self.best_epoch = -1
             self.best_state = None
             self._val = []
+            # mixup's draws, seeded apart from the augmentation's
+            self._mix_rng = np.random.default_rng(seed)
+            self._mix_perm = torch.Generator().manual_seed(seed)
 
         def training_step(self, batch, batch_idx):
             x, y = batch
             with torch.no_grad():
                 x = self.augment(x)
-            loss = F.cross_entropy(self.model(x), y, weight=self.class_weight, label_smoothing=label_smoothing)
+            if mixup > 0:  # Zhang et al. 2018: each cell blended with another of the batch, and its loss
+                lam = float(self._mix_rng.beta(mixup, mixup))
+                perm = torch.randperm(len(y), generator=self._mix_perm)
+                logits = self.model(lam * x + (1 - lam) * x[perm])
+                loss = (lam * F.cross_entropy(logits, y, weight=self.class_weight, label_smoothing=label_smoothing)
+                        + (1 - lam) * F.cross_entropy(logits, y[perm], weight=self.class_weight,
+                                                      label_smoothing=label_smoothing))
+            else:
+                loss = F.cross_entropy(self.model(x), y, weight=self.class_weight, label_smoothing=label_smoothing)
             self.log("train/loss", loss, on_step=False, on_epoch=True)
             return loss
 
@@ -155,7 +166,7 @@ def train_network(cells: torch.Tensor, labels: torch.Tensor, n_classes: int, gro
                   epochs: int, batch_size: int, lr: float, weight_decay: float, class_weight: str | None,
                   width: int, augment: Sequence[str], val_fraction: float, patience: int, lr_patience: int,
                   seed: int, log_dir: str | None, input_norm: str = "dataset", dropout: float = 0.2,
-                  label_smoothing: float = 0.0, arch: str = "resnet") -> TrainedNetwork:
+                  label_smoothing: float = 0.0, arch: str = "resnet", mixup: float = 0.0) -> TrainedNetwork:
     """Train a :class:`TerrainCNN` on checked cells ``(B, 1, h, w)`` and
     labels ``(B,)`` (see :class:`~asas_torch.classify.cnn.CNNClassifier` for
     the parameters)."""
@@ -181,7 +192,7 @@ def train_network(cells: torch.Tensor, labels: torch.Tensor, n_classes: int, gro
     model = ARCHITECTURES[arch](n_classes, float(x_tr.mean()), std, width=width, dropout=dropout,
                                 input_norm=input_norm)
     lit = _lightning_module(model, aug, weight, lr, weight_decay, n_classes, lr_patience, epochs, bool(len(va)),
-                            label_smoothing)
+                            label_smoothing, mixup, seed)
     loader = torch.utils.data.DataLoader(
         torch.utils.data.TensorDataset(x_tr, y_tr), batch_size=batch_size, shuffle=True,
         generator=torch.Generator().manual_seed(seed),
