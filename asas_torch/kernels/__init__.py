@@ -1,5 +1,6 @@
-"""Fused CPU kernels (Numba): the per-pixel stages that follow the filtering
-of the descriptors, and the k-NN selection, as one compiled pass each.
+"""Fused CPU kernels (Numba): the per-pixel stages of the descriptors (with
+HOG's resize and GIST's filtering inside them), and the k-NN selection, as
+one compiled pass each.
 
 This is the public interface; the kernels live in :mod:`.hog`, :mod:`.gabor`,
 :mod:`.textons` and :mod:`.select` (shared options in :mod:`._common`),

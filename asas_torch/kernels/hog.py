@@ -7,8 +7,9 @@ bin index, scatter: about ten passes) held it near 40,000 cells/s on two
 cores; GIST's (recombining the complex parts of each Gabor response, its
 magnitude, the per-cell mean: about a dozen passes and two gathers) took
 about half of GIST's time. Each kernel here does its stage in one pass per
-cell, compiled by Numba, with the cells spread over the cores. The filtering
-itself (GEMMs, FFTs, convolutions) stays in torch.
+cell, compiled by Numba, with the cells spread over the cores. MR8's
+filtering (FFTs) stays in torch; HOG's resize and GIST's Gabor filtering
+run inside their kernels, multiplying only the non-zero taps.
 
 Threads: a kernel runs on ``torch.get_num_threads()`` cores, and serially
 with one thread, so a forked worker (one torch thread) never starts a
