@@ -82,15 +82,16 @@ def _lightning_module(model: TerrainCNN, augment: nn.Module, class_weight: torch
             x, y = batch
             with torch.no_grad():
                 x = self.augment(x)
+            def loss_of(logits, target):
+                return F.cross_entropy(logits, target, weight=self.class_weight, label_smoothing=label_smoothing)
+
             if mixup > 0:  # Zhang et al. 2018: each cell blended with another of the batch, and its loss
                 lam = float(self._mix_rng.beta(mixup, mixup))
                 perm = torch.randperm(len(y), generator=self._mix_perm)
                 logits = self.model(lam * x + (1 - lam) * x[perm])
-                loss = (lam * F.cross_entropy(logits, y, weight=self.class_weight, label_smoothing=label_smoothing)
-                        + (1 - lam) * F.cross_entropy(logits, y[perm], weight=self.class_weight,
-                                                      label_smoothing=label_smoothing))
+                loss = lam * loss_of(logits, y) + (1 - lam) * loss_of(logits, y[perm])
             else:
-                loss = F.cross_entropy(self.model(x), y, weight=self.class_weight, label_smoothing=label_smoothing)
+                loss = loss_of(self.model(x), y)
             self.log("train/loss", loss, on_step=False, on_epoch=True)
             return loss
 

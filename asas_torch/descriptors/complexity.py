@@ -75,10 +75,10 @@ def implemented_ops(descriptor, cell_size: int = 50) -> int:
             path = _path(descriptor.conv, s.side, n)
             col0_real, last_real = s.real_factors()  # zero products skipped
             if path == "banded":  # per row: the padded columns, then the outputs, each kernel's taps only
+                from asas_torch.kernels.gabor import banded_widths
+
                 u = k // 2 + 1
-                lanes = 8  # rows rounded up to whole vectors (kernels.gabor._LANES)
-                we = -(-n // lanes) * lanes
-                wpe = -(-(we + 2 * s.radius) // lanes) * lanes
+                we, wpe = banded_widths(n, s.radius)
                 col = (2 * u - col0_real) * n * wpe * s.side
                 row = (4 * u - 2 * col0_real - 2 * last_real) * n * we * s.side
                 total += 2 * (col + row) + 10 * k * n * n

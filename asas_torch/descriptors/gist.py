@@ -251,9 +251,10 @@ def _gabor_mean_magnitude(cells: torch.Tensor, scale: _GaborScale, conv: str) ->
     """``(B, 1, h, w)`` -> ``(B, n_orientations)`` mean |response|."""
     n = scale.kernels.shape[0]
     h, w = cells.shape[-2:]
-    path = _path(conv, scale.side, min(h, w), fused_cpu(cells))
+    fused = fused_cpu(cells)
+    path = _path(conv, scale.side, min(h, w), fused)
     if path == "banded":
-        if not fused_cpu(cells):
+        if not fused:
             raise ValueError("conv='banded' is the CPU kernel (no autograd); use 'separable' or 'auto' for "
                              f"cells on {cells.device} or tracked by autograd")
         from asas_torch.kernels import gabor_banded_mean_magnitudes

@@ -194,7 +194,8 @@ def _row_pass(zr, zi, kr, ki, we, a, b, cc, d, kind):  # pragma: no cover - comp
 
 @numba.njit(**OPTS)
 def _mirror(j, n):  # pragma: no cover - compiled
-    # j reflected into [0, n) without repeating the edge, for -n < j < 2 n - 1.
+    # j reflected into [0, n) without repeating the edge, for -n < j < 2 n - 1
+    # (descriptors.filters._mirror_index, compiled, for a pad under n).
     if j < 0:
         return -j
     if j >= n:
@@ -249,9 +250,17 @@ def _cell_banded(x, c, r, colr, coli, rowr, rowi, n, col0_real, last_real, out,
 
 
 @numba.njit(**OPTS)
-def _banded_buffers(h, w, r, dtype):  # pragma: no cover - compiled
+def banded_widths(w, r):  # pragma: no cover - compiled
+    """``(we, wpe)``: the row pass's outputs per row and the padded row of
+    ``w``-pixel rows and radius ``r``, rounded up to whole vectors (what the
+    kernel computes; also called from Python by the cost model)."""
     we = (w + _LANES - 1) // _LANES * _LANES
-    wpe = (we + 2 * r + _LANES - 1) // _LANES * _LANES
+    return we, (we + 2 * r + _LANES - 1) // _LANES * _LANES
+
+
+@numba.njit(**OPTS)
+def _banded_buffers(h, w, r, dtype):  # pragma: no cover - compiled
+    we, wpe = banded_widths(w, r)
     return (np.empty((h + 2 * r, wpe), dtype), np.empty(wpe, dtype), np.zeros(wpe, dtype),
             np.empty(we, dtype), np.empty(we, dtype), np.empty(we, dtype), np.empty(we, dtype))
 
