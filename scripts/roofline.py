@@ -114,8 +114,8 @@ def stage_costs(rates: dict) -> list[dict]:
                 "gradients, binning, mirror symmetry in the fused kernel)"),
         ("gist", f"GIST: {rates['gist']['module'].out_dim} Gabor filters (separable, each kernel's taps only, "
                  "and mean magnitudes in the fused kernel)"),
-        ("textons", "MR8 by FFT over the mirror period, maxima over orientations, nearest texton, histogram "
-                    "(fused kernel)"),
+        ("textons", "MR8 as the filters' parity parts (cosine / sine transforms by GEMM), maxima over "
+                    "orientations, nearest texton, histogram (fused kernel)"),
     ):
         cost = descriptor_cost(rates[name]["module"])
         rows.append({"stage": name, "what": what, "flops": cost["flops"], "bytes": cost["bytes"],
@@ -243,14 +243,15 @@ def report(rows, peak, bw, e2e, env) -> str:
         "the GEMMs split each product and gained 1.2-1.35x from the second core. Its loops are "
         "load- and store-bound on the level-1 cache (the compiler keeps the outputs in memory between taps), "
         "so it runs at about a third of the GEMM rate.",
-        "- **Textons**: the FLOPs are FFTs (counted as 5 n log2 n), which run at a small fraction of a GEMM's rate. "
-        "The fused CPU path filters over the cell's mirror period: 7 complex 98x98 inverse transforms per cell, "
-        "each read at four mirrored positions, instead of 19 of 100x100 (7.1 instead of 12.6 MFLOP). On the first "
-        "machine (Intel, AVX-512) the inverse FFTs (about 90 us per cell on 2 threads) and the kernel that "
-        "combines the views, takes the maxima and finds the nearest texton (70-90 us) took about equal time; on "
-        "the AMD EPYC (AVX2) the inverse FFTs take 557 of 1,090 us per cell on one thread (7.9 GFLOP/s) and the "
-        "kernel 359 (docs/descriptors.md). The separable filters as matrix products were "
-        "measured slower than the FFT channels they would replace.",
+        "- **Textons**: the fused CPU path filters each cell as the filters' parity parts (even or odd in rows "
+        "and in columns): the correlation of the cell's mirror extension with each part is a real cosine or sine "
+        "transform of the cell's spectrum, two GEMMs of 50 deep per part, and the 38 filters are sums of 38 parts "
+        "(19 MFLOP per cell). That is 3x the FLOPs of the mirror-period FFT it replaced (7 complex 98x98 inverse "
+        "transforms, 7.1 MFLOP counted as 5 n log2 n), but the GEMMs run at 40-50 GFLOP/s per core here and "
+        "torch's FFT of 98 = 2 x 7 x 7 points at about 5: 438 against 1,285 us per cell for the transforms, one "
+        "thread. Per cell on one thread the transforms take about 500 us and the kernel that sums each filter's "
+        "parts, takes the maxima and finds the nearest texton about 180 (docs/descriptors.md). Above 96 pixels "
+        "a side the FFT is kept.",
         "- **k-NN**: per block of 64 queries and library tile of at most 5,120 rows, one 32-deep GEMM (skinny, so "
         "below peak), then a compiled merge into each query's running k smallest while the tile's distances are "
         "still in cache: memory traffic is the library once per block, and the merge's comparisons are the rest "

@@ -245,10 +245,124 @@ class TestMirrorPeriod:
                 serial = t(cells)
             finally:
                 torch.set_num_threads(threads)
-            t.mirror_fft = False
+            t.filtering = "padded"
             padded = t(cells)
         assert torch.equal(serial, mirror)
         assert mirror.dtype == dtype and mirror.shape == (40, 8)
         # float32: one pixel may flip at a near-tie; float64: equal.
         assert (mirror - padded).abs().max() <= (0 if dtype == torch.float64 else 1.0 / 2500 + 1e-7)
         assert torch.allclose(mirror.sum(1), torch.ones(40, dtype=dtype))
+
+
+class TestParityParts:
+    """The fused CPU path's filtering by the filters' parity parts
+    (mirror_parity): cosine and sine transforms by GEMMs, equal to the
+    mirror-border correlation."""
+
+    @staticmethod
+    def _responses(cells, mr8):
+        from asas_torch.descriptors.mirror_parity import parity_components, parity_responses
+
+        bank = mr8.parity_bank(*cells.shape[-2:])
+        return parity_responses(parity_components(cells, bank), bank).numpy()
+
+    @pytest.mark.parametrize("dtype, tol", [(torch.float32, 1e-6), (torch.float64, 1e-12)])
+    @pytest.mark.parametrize("size", [(50, 50), (52, 61), (26, 30)])
+    def test_all_filters_match_scipy(self, dtype, tol, size):
+        rng = np.random.default_rng(3)
+        cells = textured_cells(2, size=max(size), seed=5)[:, : size[0], : size[1]] + 0.05 * rng.random((2, *size))
+        mr8 = MR8()
+        # 38 filters, 38 distinct parts: the filters at a and pi - a share theirs up to sign
+        assert mr8.parity_bank(*size).n_components == 38
+        ours = self._responses(torch.from_numpy(cells)[:, None].to(dtype), mr8)
+        for i, c in enumerate(cells):
+            ref = ref_raw(c, mr8.kernels)
+            assert ours[i].shape == ref.shape
+            assert np.abs(ours[i] - ref).max() / np.abs(ref).max() < tol
+
+    @pytest.mark.parametrize("n_orientations, n_parts", [(4, 18), (5, 22)])
+    def test_other_orientation_counts(self, n_orientations, n_parts):
+        cell = textured_cells(1, seed=8)
+        mr8 = MR8(scales=(1.0, 2.0), n_orientations=n_orientations)
+        assert mr8.parity_bank(50, 50).n_components == n_parts
+        ours = self._responses(torch.from_numpy(cell)[:, None], mr8)[0]
+        ref = ref_raw(cell[0], mr8.kernels)
+        assert ours.shape == (2 * 2 * n_orientations + 2, 50, 50)
+        assert np.abs(ours - ref).max() / np.abs(ref).max() < 1e-12
+
+    def test_parts_hand_made(self):
+        from asas_torch.descriptors.mirror_parity import ParityBank
+
+        even = np.zeros((3, 3))
+        even[1] = [1.0, 2.0, 1.0]  # even in both: one part
+        odd = np.zeros((3, 3))
+        odd[1] = [-1.0, 0.0, 1.0]  # even in rows, odd in columns
+        kernels = [even, odd, -odd, even + odd]
+        bank = ParityBank(np.stack(kernels), 8, 8)
+        assert bank.n_components == 2 and [g[0] for g in bank.groups] == [(1, 1), (1, -1)]
+        assert bank.parts.tolist() == [[0, 0], [1, 1], [1, 1], [0, 1]]
+        assert bank.signs.tolist() == [[1, 0], [1, 0], [-1, 0], [1, 1]]
+        cell = np.random.default_rng(0).random((8, 8))
+        ours = self._responses_of(bank, cell)
+        for k, got in zip(kernels, ours):
+            np.testing.assert_allclose(got, ndi.correlate(cell, k, mode="mirror"), atol=1e-12)
+
+    @staticmethod
+    def _responses_of(bank, cell):
+        from asas_torch.descriptors.mirror_parity import parity_components, parity_responses
+
+        x = torch.from_numpy(cell)[None, None]
+        return parity_responses(parity_components(x, bank), bank)[0].numpy()
+
+    def test_bad_banks_are_refused(self):
+        from asas_torch.descriptors.mirror_parity import ParityBank, parity_components
+
+        rng = np.random.default_rng(1)
+        with pytest.raises(ValueError, match="kernel 0 has 4 parity parts"):
+            ParityBank(rng.random((1, 5, 5)), 20, 20)  # no symmetry: all four parts
+        with pytest.raises(ValueError, match="do not fit in the mirror period"):
+            ParityBank(mr8_bank(), 20, 20)
+        bank = ParityBank(mr8_bank(), 50, 50)
+        with pytest.raises(ValueError, match=r"built for \(50, 50\) cells, got 40x50"):
+            parity_components(torch.zeros(1, 1, 40, 50), bank)
+        with pytest.raises(ValueError, match="work must hold"):
+            parity_components(torch.zeros(2, 1, 50, 50), bank, torch.empty(10))
+
+    def test_path_choice(self):
+        mr8 = MR8()
+        assert mr8.fused_path(50, 50)[0] == "parity" and mr8.fused_path(96, 80)[0] == "parity"
+        assert mr8.fused_path(100, 100)[0] == "mirror" and mr8.fused_path(300, 300)[0] == "padded"
+        assert mr8.fused_path(50, 50, "mirror")[0] == "mirror" and mr8.fused_path(50, 50, "padded")[0] == "padded"
+        assert mr8.fused_path(200, 200, "parity")[0] == "parity"
+        assert mr8.fused_path(20, 20)[0] == "padded"  # the kernels do not fit any mirror period
+        with pytest.raises(ValueError, match="filtering='fft' is not allowed"):
+            mr8.fused_path(50, 50, "fft")
+
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+    def test_fused_paths_agree(self, dtype):
+        cells = torch.from_numpy(textured_cells(40, seed=11))[:, None].to(dtype)
+        t = Textons(n_textons=8, seed=3).fit(cells[:10].float())
+        threads = torch.get_num_threads()
+        got = {}
+        with torch.no_grad():
+            for path in ("parity", "mirror"):
+                t.filtering = path
+                got[path] = t(cells)
+            t.filtering = "parity"
+            try:
+                torch.set_num_threads(1)  # the serial kernel, one-thread GEMMs
+                serial = t(cells)
+            finally:
+                torch.set_num_threads(threads)
+        assert torch.equal(serial, got["parity"]) or dtype == torch.float32 and \
+            (serial - got["parity"]).abs().max() <= 1.0 / 2500 + 1e-7  # GEMM blocking may differ by thread count
+        assert got["parity"].dtype == dtype and got["parity"].shape == (40, 8)
+        assert (got["parity"] - got["mirror"]).abs().max() <= (0 if dtype == torch.float64 else 1.0 / 2500 + 1e-7)
+        assert torch.allclose(got["parity"].sum(1), torch.ones(40, dtype=dtype))
+
+    def test_kernel_checks_its_layout(self):
+        from asas_torch.kernels import mr8_parity_histograms
+
+        comp = torch.zeros(38, 2, 50, 50)
+        with pytest.raises(ValueError, match="mr8_parity_histograms: expected 36 oriented filters"):
+            mr8_parity_histograms(comp, np.zeros((30, 2), np.int64), np.zeros((30, 2)), 36, 6, torch.zeros(4, 8))

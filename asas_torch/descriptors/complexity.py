@@ -97,7 +97,10 @@ def implemented_ops(descriptor, cell_size: int = 50) -> int:
     if name == "textons":
         kern = descriptor.mr8.kernels
         nn = 2 * n * n * descriptor.n_textons * descriptor.textons.shape[1]
-        mirror = descriptor.mr8.mirror_bank(n, n)
+        path, bank = descriptor.mr8.fused_path(n, n, descriptor.filtering)
+        if path == "parity":  # the fused CPU path's GEMMs, then each filter's one or two parts combined, abs, max
+            return int(bank.flops_per_cell() + 4 * kern.shape[0] * n * n + nn)
+        mirror = bank if path == "mirror" else None
         if mirror is not None:  # the fused CPU path over the mirror period: every transform point is read
             p, q = mirror.size
             fft = _fft_flops(p, q) + mirror.n_channels * (6 * p * q + _fft_flops(p, q))

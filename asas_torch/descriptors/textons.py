@@ -17,6 +17,7 @@ from .batching import batch_size, memory_batches
 from .filters import (MR8_SUPPORT, FFTBank, correlate_direct, correlate_fft, correlate_fft_packed, fft_bank_for,
                       fft_size, fft_work, mr8_bank)
 from .mirror_fft import MirrorBank, correlate_mirror_packed, mirror_period_size
+from .mirror_parity import ParityBank, parity_components, parity_work
 
 __all__ = ["MR8", "mr8_responses", "TextonDictionary", "Textons", "texton_histogram"]
 
@@ -25,6 +26,18 @@ _FFT_BUDGET = 6 * 2**20  # measured: 6-8 MB (4-5 cells of 50x50) beat 12 MB and 
 #: MB each), in two buffers reused across sub-batches (measured 1.3x faster
 #: per cell, one thread, than fresh 4-cell blocks; 1 cell 1.2x, 4 cells 1.0x).
 _FUSED_BUDGET = 3 * 2**20
+#: The parity path (:mod:`.mirror_parity`) up to this many pixels a side:
+#: its GEMMs grow as ``h w (h + w)``, the FFT's work as ``h w log(h w)``.
+#: Measured on one thread (AMD EPYC, docs/descriptors.md): 50 px 3x faster
+#: than the mirror FFT, 75 px 1.6x, 100 px about equal.
+PARITY_MAX_SIDE = 96
+#: The parity path's sub-batches, per thread: its three buffers for about 7
+#: cells of 50x50. Measured on 2 threads (2,048 cells, best of 3): 3 MB
+#: 2,247-2,321 cells/s, 8 MB 2,692-2,846, 12-32 MB 2,643-2,961 (the
+#: GEMMs split over the threads gain from larger batches).
+_PARITY_BUDGET = 8 * 2**20
+#: The fused paths, by name (:meth:`MR8.fused_path`).
+FILTERINGS = ("auto", "parity", "mirror", "padded")
 #: The torch path (other devices, autograd) keeps all responses and
 #: distances of a sub-batch: about 130 cells of 50x50 in float32.
 _TORCH_BUDGET = 256 * 2**20
@@ -47,6 +60,7 @@ class MR8:
         self.radius = support // 2
         self._fft = {}
         self._mirror = {}
+        self._parity = {}
         self._weight = {}
 
     def weight(self, device, dtype) -> torch.Tensor:
@@ -92,6 +106,33 @@ class MR8:
             cheaper = points <= padded and min(size) >= self.support
             self._mirror[(h, w)] = MirrorBank(self.kernels, groups, size) if cheaper else None
         return self._mirror[(h, w)]
+
+    def parity_bank(self, h: int, w: int) -> ParityBank | None:
+        """The :class:`~asas_torch.descriptors.mirror_parity.ParityBank` for
+        ``h x w`` cells, or ``None`` where the kernels do not fit in the
+        mirror period (cells under ``support / 2 + 1`` pixels a side)."""
+        if (h, w) not in self._parity:
+            fits = 2 * (min(h, w) - 1) >= self.support
+            self._parity[(h, w)] = ParityBank(self.kernels, h, w) if fits else None
+        return self._parity[(h, w)]
+
+    def fused_path(self, h: int, w: int, filtering: str = "auto") -> tuple[str, object]:
+        """The fused CPU path's filtering for ``h x w`` cells, and its bank:
+        ``("parity", ParityBank)``, ``("mirror", MirrorBank)`` or ``("padded",
+        FFTBank)``. ``"auto"``: the parity parts up to :data:`PARITY_MAX_SIDE`
+        pixels a side, then the mirror FFT where it needs fewer FFT points
+        than the padded one; a named path falls back the same way where it
+        does not apply (kernels larger than the mirror period)."""
+        check_option("filtering", filtering, FILTERINGS)
+        if filtering in ("auto", "parity") and (filtering == "parity" or max(h, w) <= PARITY_MAX_SIDE):
+            bank = self.parity_bank(h, w)
+            if bank is not None:
+                return "parity", bank
+        if filtering != "padded":
+            bank = self.mirror_bank(h, w)
+            if bank is not None:
+                return "mirror", bank
+        return "padded", self.bank(h, w)
 
     def reduce(self, resp: torch.Tensor) -> torch.Tensor:
         """``(B, 2 S n + 2, h, w)`` raw responses -> ``(B, 2 + 2 S, h, w)``."""
@@ -226,9 +267,9 @@ class Textons(Descriptor):
     """
 
     name = "textons"
-    #: The fused CPU path filters over the mirror period where that needs
-    #: fewer FFT points (:meth:`MR8.mirror_bank`); ``False`` keeps the padded FFT.
-    mirror_fft = True
+    #: The fused CPU path's filtering (:meth:`MR8.fused_path`): ``"auto"``,
+    #: or ``"parity"``, ``"mirror"``, ``"padded"`` to compare them.
+    filtering = "auto"
 
     def __init__(
         self,
@@ -332,37 +373,47 @@ class Textons(Descriptor):
         return torch.cat(parts)
 
     def _describe_fused(self, cells):
-        """CPU: the FFT filtering in torch, then the MR8 maxima, the nearest
-        texton and the histogram in one pass over the packed filter outputs
-        (:func:`asas_torch.kernels.mr8_texton_histograms`), with no unpacked
-        ``(B, 38, h, w)`` or ``(B, 8, h, w)`` responses in memory.
+        """CPU: the filtering in torch, then the MR8 maxima, the nearest
+        texton and the histogram in one compiled pass over the filter outputs
+        (:mod:`asas_torch.kernels`), with no ``(B, 38, h, w)`` responses
+        or ``(B, 8, h, w)`` maxima in memory.
 
-        Where it needs fewer FFT points (cells up to about 240 pixels a side) the
-        filtering runs over the mirror period (:mod:`.mirror_fft`): 7
-        complex transforms of 98 x 98 per 50 x 50 cell instead of 19 of
-        100 x 100, read by :func:`asas_torch.kernels.mr8_mirror_histograms`
-        (measured 2.4x the cells per second of the padded FFT, 2 threads)."""
-        from asas_torch.kernels import mr8_mirror_histograms, mr8_texton_histograms
+        The filtering (:meth:`MR8.fused_path`): for cells up to
+        :data:`PARITY_MAX_SIDE` a side, the filters' parity parts on the cell
+        by GEMMs (:mod:`.mirror_parity`; 38 real transforms of 50 x 50 per
+        50 x 50 cell, measured 3x faster than the mirror FFT on one thread);
+        then the FFT over the mirror period (:mod:`.mirror_fft`: 7 complex
+        transforms of 98 x 98 for 50 x 50, against 19 of 100 x 100 padded)
+        where it needs fewer FFT points than the padded FFT."""
+        from asas_torch.kernels import mr8_mirror_histograms, mr8_parity_histograms, mr8_texton_histograms
 
         h, w = cells.shape[-2:]
-        mirror = self.mr8.mirror_bank(h, w) if self.mirror_fft else None
-        fb = self.mr8.bank(h, w) if mirror is None else mirror.fft
+        path, bank = self.mr8.fused_path(h, w, self.filtering)
+        fb = bank.fft if path == "mirror" else bank
         n_oriented = 2 * len(self.scales) * self.mr8.n_orientations
         dtype = torch.float64 if cells.dtype == torch.float64 else torch.float32
         hist = torch.empty((cells.shape[0], self.n_textons), dtype=dtype)  # one buffer (see mr8_texton_histograms)
         double = dtype == torch.float64
         per_cell = fb.bytes_per_cell(double)
-        budget = _FUSED_BUDGET * torch.get_num_threads()
-        work = fft_work(fb, min(cells.shape[0], batch_size(per_cell, budget)), "cpu", double)
+        budget = (_PARITY_BUDGET if path == "parity" else _FUSED_BUDGET) * torch.get_num_threads()
+        n_work = min(cells.shape[0], batch_size(per_cell, budget))
+        if path == "parity":
+            work = parity_work(bank, n_work, "cpu", double)
+        else:
+            work = fft_work(fb, n_work, "cpu", double)
         for sl in memory_batches(cells.shape[0], per_cell, budget):
-            if mirror is None:
+            if path == "parity":
+                comp = parity_components(cells[sl], bank, work)
+                mr8_parity_histograms(comp, bank.parts, bank.signs, n_oriented, self.mr8.n_orientations,
+                                      self.textons, out=hist[sl])
+            elif path == "mirror":
+                packed = correlate_mirror_packed(cells[sl], bank, work=work)
+                mr8_mirror_histograms(packed, h, w, bank.transform, bank.weights, n_oriented,
+                                      self.mr8.n_orientations, self.textons, out=hist[sl])
+            else:
                 packed, rows, cols = correlate_fft_packed(cells[sl], fb, work=work)
                 mr8_texton_histograms(packed, rows, cols, n_oriented, self.mr8.n_orientations, self.textons,
                                       out=hist[sl])
-            else:
-                packed = correlate_mirror_packed(cells[sl], mirror, work=work)
-                mr8_mirror_histograms(packed, h, w, mirror.transform, mirror.weights, n_oriented,
-                                      self.mr8.n_orientations, self.textons, out=hist[sl])
         return hist.to(cells.dtype)
 
     def describe_image(self, images, cell_size):

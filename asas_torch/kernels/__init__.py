@@ -16,7 +16,8 @@ the tests check the kernels against them (docs/descriptors.md).
 - :func:`gabor_banded_mean_magnitudes`: GIST's filtering and mean magnitudes, one scale, per cell;
   :func:`gabor_mean_magnitudes`: GIST's recombination of the separable GEMM path's Gabor responses.
 - :func:`mr8_texton_histograms`: MR8 maxima, nearest texton and counts (:func:`mr8_mirror_histograms`:
-  the same from transforms over the cell's mirror period, each read at four mirrored positions).
+  the same from transforms over the cell's mirror period, each read at four mirrored positions;
+  :func:`mr8_parity_histograms`: from the filters' parity parts on the cell).
 - :func:`smallest_k_update`: the exact running top-k of the k-NN, one distance tile at a time.
 """
 
@@ -26,7 +27,7 @@ import torch
 
 __all__ = ["fused_cpu", "hog_histograms", "hog_histograms_separable", "banded_rows_apply", "hog_finish",
            "gabor_mean_magnitudes", "gabor_banded_mean_magnitudes", "mr8_texton_histograms", "mr8_mirror_histograms",
-           "smallest_k_update"]
+           "mr8_parity_histograms", "smallest_k_update"]
 
 
 def fused_cpu(t: torch.Tensor) -> bool:
@@ -45,6 +46,7 @@ _HOMES = {
     "gabor_banded_mean_magnitudes": "gabor",
     "mr8_texton_histograms": "textons",
     "mr8_mirror_histograms": "textons",
+    "mr8_parity_histograms": "textons",
     "smallest_k_update": "select",
 }
 

@@ -4,7 +4,9 @@ the orientations, the nearest texton and the histogram, in one pass per cell.
 :func:`mr8_texton_histograms` reads the padded FFT outputs (one real filter
 per transform); :func:`mr8_mirror_histograms` the transforms over the mirror
 period, each read at four mirrored positions
-(:mod:`asas_torch.descriptors.mirror_fft`).
+(:mod:`asas_torch.descriptors.mirror_fft`); :func:`mr8_parity_histograms`
+the parity parts of the filters on the cell
+(:mod:`asas_torch.descriptors.mirror_parity`), one or two summed per filter.
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import torch
 
 from ._common import OPTS, run
 
-__all__ = ['mr8_texton_histograms', 'mr8_mirror_histograms']
+__all__ = ['mr8_texton_histograms', 'mr8_mirror_histograms', 'mr8_parity_histograms']
 
 
 @numba.njit(**OPTS)
@@ -154,15 +156,17 @@ def mr8_texton_histograms(packed: torch.Tensor, rows: slice, cols: slice, n_orie
     return out
 
 
-def _prepare(name, raw, textons, out):
+def _prepare(name, raw, textons, out, n_cells=None):
     """The textons in ``raw``'s precision, half their squared norms, and the
-    zeroed ``(B, k)`` result (``out`` checked, or a new one) with its numpy view."""
+    zeroed ``(B, k)`` result (``out`` checked, or a new one) with its numpy
+    view; ``B``: ``n_cells``, by default ``raw``'s first axis."""
     t = textons.detach().to("cpu", torch.float64 if raw.dtype == np.float64 else torch.float32).contiguous().numpy()
     half_sq = (0.5 * (t * t).sum(1)).astype(t.dtype)
+    b = raw.shape[0] if n_cells is None else n_cells
     if out is None:
-        out = torch.zeros((raw.shape[0], t.shape[0]), dtype=torch.float64 if raw.dtype == np.float64 else torch.float32)
-    if out.shape != (raw.shape[0], t.shape[0]) or not out.is_contiguous() or out.numpy().dtype != raw.dtype:
-        raise ValueError(f"{name}: out must be a contiguous {(raw.shape[0], t.shape[0])} tensor "
+        out = torch.zeros((b, t.shape[0]), dtype=torch.float64 if raw.dtype == np.float64 else torch.float32)
+    if out.shape != (b, t.shape[0]) or not out.is_contiguous() or out.numpy().dtype != raw.dtype:
+        raise ValueError(f"{name}: out must be a contiguous {(b, t.shape[0])} tensor "
                          f"of {raw.dtype}, got {tuple(out.shape)} {out.dtype}")
     counts = out.numpy()
     counts[:] = 0.0
@@ -318,4 +322,97 @@ def mr8_mirror_histograms(packed: torch.Tensor, h: int, w: int, transform: np.nd
     # cell end to end on 2 threads.
     run(_mirror_serial, _mirror_parallel, b, rows, h, w, *layout, t, half_sq, counts, min_cells=0)
     counts /= rows.dtype.type(h * w)
+    return out
+
+
+# --------------------------------------------------------------------------
+# From the parity parts (asas_torch.descriptors.mirror_parity)
+# --------------------------------------------------------------------------
+
+
+@numba.njit(**OPTS)
+def _cell_parity(comp, c, ia, ib, sa, sb, grp, signed, textons, half_sq, resp, fold, best, label, out):
+    # pragma: no cover - compiled
+    # comp: (C, B, h * w) the parity components; filter f is
+    # sa[f] * comp[ia[f]] + sb[f] * comp[ib[f]], MR8 response grp[f], signed
+    # or the maximum of |.| (out of place through fold, which vectorises:
+    # see _cell_mirror). resp, best, label as in _cell_textons. (Tiles of
+    # 256 or 512 pixels, to keep resp in the level-1 cache through the
+    # nearest texton, measured no faster: 181-390 against 185-190 us a
+    # cell, one thread.)
+    npx = comp.shape[2]
+    for g in range(resp.shape[0]):
+        resp[g, :] = 0.0
+    for f in range(ia.shape[0]):
+        a, b = comp[ia[f], c], comp[ib[f], c]
+        ka, kb = sa[f], sb[f]
+        dst = resp[grp[f]]
+        if signed[f]:
+            for j in range(npx):
+                dst[j] = ka * a[j] + kb * b[j]
+        else:
+            for j in range(npx):
+                v = abs(ka * a[j] + kb * b[j])
+                fold[j] = max(v, dst[j])
+            dst[:] = fold
+    _nearest_counts(resp, npx, textons, half_sq, best, label, out[c])
+
+
+@numba.njit(**OPTS)
+def _parity_serial(comp, ia, ib, sa, sb, grp, signed, textons, half_sq, out):
+    # pragma: no cover - compiled
+    npx = comp.shape[2]
+    resp = np.empty((textons.shape[1], npx), comp.dtype)
+    fold = np.empty(npx, comp.dtype)
+    best = np.empty(npx, comp.dtype)
+    label = np.zeros(npx, np.int32)
+    for c in range(out.shape[0]):
+        _cell_parity(comp, c, ia, ib, sa, sb, grp, signed, textons, half_sq, resp, fold, best, label, out)
+
+
+@numba.njit(parallel=True, **OPTS)
+def _parity_parallel(comp, ia, ib, sa, sb, grp, signed, textons, half_sq, out):
+    # pragma: no cover - compiled
+    npx = comp.shape[2]
+    for c in numba.prange(out.shape[0]):
+        resp = np.empty((textons.shape[1], npx), comp.dtype)
+        fold = np.empty(npx, comp.dtype)
+        best = np.empty(npx, comp.dtype)
+        label = np.zeros(npx, np.int32)
+        _cell_parity(comp, c, ia, ib, sa, sb, grp, signed, textons, half_sq, resp, fold, best, label, out)
+
+
+def mr8_parity_histograms(components: torch.Tensor, parts: np.ndarray, signs: np.ndarray, n_oriented: int,
+                          n_orient: int, textons: torch.Tensor, out: torch.Tensor | None = None) -> torch.Tensor:
+    """Texton histograms from the parity parts of the MR8 filters' responses.
+
+    Args:
+        components: ``(C, B, h, w)`` real, from
+            :func:`asas_torch.descriptors.mirror_parity.parity_components`
+            (read in place when contiguous).
+        parts, signs: ``(K, 2)``: filter ``q`` of the MR8 bank (order of
+            :func:`asas_torch.descriptors.filters.mr8_bank`) is
+            ``signs[q, 0] * components[parts[q, 0]] + signs[q, 1] * components[parts[q, 1]]``
+            (:class:`asas_torch.descriptors.mirror_parity.ParityBank`).
+        n_oriented, n_orient, textons, out: as for :func:`mr8_texton_histograms`.
+
+    Returns:
+        ``(B, k)`` histograms, as :func:`mr8_texton_histograms` gives them.
+    """
+    c, b, h, w = components.shape
+    comp = components.detach().contiguous().reshape(c, b, h * w).numpy()
+    parts = np.asarray(parts, np.int64)
+    if n_oriented % n_orient or parts.shape != (n_oriented + 2, 2) or parts.max() >= c:
+        raise ValueError(f"mr8_parity_histograms: expected {n_oriented} oriented filters in groups of {n_orient} "
+                         f"and 2 more, each summing parts of the {c} components; got parts of shape {parts.shape}")
+    f = np.arange(n_oriented + 2)
+    grp = np.where(f < n_oriented, 2 + f // n_orient, f - n_oriented)
+    sg = np.asarray(signs, comp.dtype)
+    t, half_sq, out, counts = _prepare("mr8_parity_histograms", comp, textons, out, n_cells=b)
+    # Parallel from one cell per thread, as for mr8_mirror_histograms (a
+    # sub-batch holds a few cells, each ~100 us of work).
+    run(_parity_serial, _parity_parallel, b, comp, np.ascontiguousarray(parts[:, 0]), np.ascontiguousarray(parts[:, 1]),
+        np.ascontiguousarray(sg[:, 0]), np.ascontiguousarray(sg[:, 1]), grp, f >= n_oriented, t, half_sq, counts,
+        min_cells=0)
+    counts /= comp.dtype.type(h * w)
     return out
