@@ -179,24 +179,6 @@ def _prepare(name, raw, textons, out, n_cells=None):
 
 
 @numba.njit(**OPTS)
-def _combine(dst, a, b, ka, kb, signed, fold):
-    # pragma: no cover - compiled
-    # One filter's response ka * a + kb * b into its MR8 response dst:
-    # signed, or the maximum with |.| (out of place through fold, then
-    # copied back, which vectorises; in place LLVM kept it scalar: vmaxss,
-    # measured on AVX2, Numba 0.68).
-    n = dst.shape[0]
-    if signed:
-        for x in range(n):
-            dst[x] = ka * a[x] + kb * b[x]
-    else:
-        for x in range(n):
-            v = abs(ka * a[x] + kb * b[x])
-            fold[x] = max(v, dst[x])
-        dst[:] = fold[:n]
-
-
-@numba.njit(**OPTS)
 def _cell_mirror(rows, c, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_sq, resp, views, fold, best, label,
                  out):
     # pragma: no cover - compiled
@@ -210,7 +192,10 @@ def _cell_mirror(rows, c, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_s
     # flat interleaved row into 1-D rows, which vectorises (measured 3x
     # faster than through strided (B, C, P, Q, 2) views); two views per
     # filter measured 1.15x faster than four weights.
-    # fold: (w,) scratch for _combine. resp, best, label as in _cell_textons.
+    # fold: (w,) scratch: the maximum over orientations goes out of place
+    # (into fold, then copied back), which vectorises; in place LLVM kept it
+    # scalar (vmaxss; measured on AVX2, Numba 0.68). resp, best, label as in
+    # _cell_textons.
     p, q2 = rows.shape[2], rows.shape[3]
     n_filters = tr.shape[0]
     for g in range(resp.shape[0]):
@@ -241,8 +226,17 @@ def _cell_mirror(rows, c, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_s
                 i3[x] = bottom[q2 - 2 * x + 1]
             base = y * w
             for f in range(first, last):
-                _combine(resp[grp[f], base:base + w], views[tr[f] % 2, va[f]], views[tr[f] % 2, vb[f]], wa[f], wb[f],
-                         signed[f], fold)
+                dst = resp[grp[f], base:base + w]
+                a, b = views[tr[f] % 2, va[f]], views[tr[f] % 2, vb[f]]
+                ka, kb = wa[f], wb[f]
+                if signed[f]:
+                    for x in range(w):
+                        dst[x] = ka * a[x] + kb * b[x]
+                else:
+                    for x in range(w):
+                        v = abs(ka * a[x] + kb * b[x])
+                        fold[x] = max(v, dst[x])
+                    dst[:] = fold
         first = last
     _nearest_counts(resp, h * w, textons, half_sq, best, label, out[c])
 
@@ -341,7 +335,8 @@ def _cell_parity(comp, c, ia, ib, sa, sb, grp, signed, textons, half_sq, resp, f
     # pragma: no cover - compiled
     # comp: (C, B, h * w) the parity components; filter f is
     # sa[f] * comp[ia[f]] + sb[f] * comp[ib[f]], MR8 response grp[f], signed
-    # or the maximum of |.| (_combine). resp, best, label as in _cell_textons. (Tiles of
+    # or the maximum of |.| (out of place through fold, which vectorises:
+    # see _cell_mirror). resp, best, label as in _cell_textons. (Tiles of
     # 256 or 512 pixels, to keep resp in the level-1 cache through the
     # nearest texton, measured no faster: 181-390 against 185-190 us a
     # cell, one thread.)
@@ -349,7 +344,17 @@ def _cell_parity(comp, c, ia, ib, sa, sb, grp, signed, textons, half_sq, resp, f
     for g in range(resp.shape[0]):
         resp[g, :] = 0.0
     for f in range(ia.shape[0]):
-        _combine(resp[grp[f]], comp[ia[f], c], comp[ib[f], c], sa[f], sb[f], signed[f], fold)
+        a, b = comp[ia[f], c], comp[ib[f], c]
+        ka, kb = sa[f], sb[f]
+        dst = resp[grp[f]]
+        if signed[f]:
+            for j in range(npx):
+                dst[j] = ka * a[j] + kb * b[j]
+        else:
+            for j in range(npx):
+                v = abs(ka * a[j] + kb * b[j])
+                fold[j] = max(v, dst[j])
+            dst[:] = fold
     _nearest_counts(resp, npx, textons, half_sq, best, label, out[c])
 
 
