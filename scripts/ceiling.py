@@ -90,13 +90,14 @@ def descriptor_cost(module, cell_size: int = 50) -> dict:
 
     cell_bytes = cell_size * cell_size * F4
     out_bytes = module.out_dim * F4
+    path, bank = (module.mr8.fused_path(cell_size, cell_size, module.filtering) if module.name == "textons"
+                  else (None, None))
     if module.name == "hog":
         moved = cell_bytes + out_bytes
         note = "input and output (the resize's two banded passes stay in cache)"
-    elif module.name == "textons" and module.mr8.fused_path(cell_size, cell_size, module.filtering)[0] == "parity":
-        parts = module.mr8.parity_bank(cell_size, cell_size).n_components
-        # the spectra products, the first GEMM pass and the parts: each written once and read once
-        moved = cell_bytes + 3 * 2 * parts * cell_bytes + out_bytes
+    elif path == "parity":
+        # the spectra products, the first GEMM pass and the parts (the sub-batch buffers): written once, read once
+        moved = cell_bytes + 2 * bank.bytes_per_cell() + out_bytes
         note = "input; the spectra products, first GEMM pass and parts, each written and read once; output"
     else:
         # the responses as run: every filter's output written once and read once

@@ -260,10 +260,9 @@ class TestParityParts:
     mirror-border correlation."""
 
     @staticmethod
-    def _responses(cells, mr8):
+    def _responses(cells, bank):
         from asas_torch.descriptors.mirror_parity import parity_components, parity_responses
 
-        bank = mr8.parity_bank(*cells.shape[-2:])
         return parity_responses(parity_components(cells, bank), bank).numpy()
 
     @pytest.mark.parametrize("dtype, tol", [(torch.float32, 1e-6), (torch.float64, 1e-12)])
@@ -274,7 +273,7 @@ class TestParityParts:
         mr8 = MR8()
         # 38 filters, 38 distinct parts: the filters at a and pi - a share theirs up to sign
         assert mr8.parity_bank(*size).n_components == 38
-        ours = self._responses(torch.from_numpy(cells)[:, None].to(dtype), mr8)
+        ours = self._responses(torch.from_numpy(cells)[:, None].to(dtype), mr8.parity_bank(*size))
         for i, c in enumerate(cells):
             ref = ref_raw(c, mr8.kernels)
             assert ours[i].shape == ref.shape
@@ -285,7 +284,7 @@ class TestParityParts:
         cell = textured_cells(1, seed=8)
         mr8 = MR8(scales=(1.0, 2.0), n_orientations=n_orientations)
         assert mr8.parity_bank(50, 50).n_components == n_parts
-        ours = self._responses(torch.from_numpy(cell)[:, None], mr8)[0]
+        ours = self._responses(torch.from_numpy(cell)[:, None], mr8.parity_bank(50, 50))[0]
         ref = ref_raw(cell[0], mr8.kernels)
         assert ours.shape == (2 * 2 * n_orientations + 2, 50, 50)
         assert np.abs(ours - ref).max() / np.abs(ref).max() < 1e-12
@@ -303,16 +302,9 @@ class TestParityParts:
         assert bank.parts.tolist() == [[0, 0], [1, 1], [1, 1], [0, 1]]
         assert bank.signs.tolist() == [[1, 0], [1, 0], [-1, 0], [1, 1]]
         cell = np.random.default_rng(0).random((8, 8))
-        ours = self._responses_of(bank, cell)
+        ours = self._responses(torch.from_numpy(cell)[None, None], bank)[0]
         for k, got in zip(kernels, ours):
             np.testing.assert_allclose(got, ndi.correlate(cell, k, mode="mirror"), atol=1e-12)
-
-    @staticmethod
-    def _responses_of(bank, cell):
-        from asas_torch.descriptors.mirror_parity import parity_components, parity_responses
-
-        x = torch.from_numpy(cell)[None, None]
-        return parity_responses(parity_components(x, bank), bank)[0].numpy()
 
     def test_bad_banks_are_refused(self):
         from asas_torch.descriptors.mirror_parity import ParityBank, parity_components
@@ -354,10 +346,12 @@ class TestParityParts:
                 serial = t(cells)
             finally:
                 torch.set_num_threads(threads)
-        assert torch.equal(serial, got["parity"]) or dtype == torch.float32 and \
-            (serial - got["parity"]).abs().max() <= 1.0 / 2500 + 1e-7  # GEMM blocking may differ by thread count
+        # float32: one pixel may flip at a near-tie (the GEMMs' blocking may
+        # differ with the thread count, and the mirror path sums otherwise); float64: equal.
+        tol = 0 if dtype == torch.float64 else 1.0 / 2500 + 1e-7
+        assert (serial - got["parity"]).abs().max() <= tol
         assert got["parity"].dtype == dtype and got["parity"].shape == (40, 8)
-        assert (got["parity"] - got["mirror"]).abs().max() <= (0 if dtype == torch.float64 else 1.0 / 2500 + 1e-7)
+        assert (got["parity"] - got["mirror"]).abs().max() <= tol
         assert torch.allclose(got["parity"].sum(1), torch.ones(40, dtype=dtype))
 
     def test_kernel_checks_its_layout(self):

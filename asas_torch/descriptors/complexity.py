@@ -100,10 +100,9 @@ def implemented_ops(descriptor, cell_size: int = 50) -> int:
         path, bank = descriptor.mr8.fused_path(n, n, descriptor.filtering)
         if path == "parity":  # the fused CPU path's GEMMs, then each filter's one or two parts combined, abs, max
             return int(bank.flops_per_cell() + 4 * kern.shape[0] * n * n + nn)
-        mirror = bank if path == "mirror" else None
-        if mirror is not None:  # the fused CPU path over the mirror period: every transform point is read
-            p, q = mirror.size
-            fft = _fft_flops(p, q) + mirror.n_channels * (6 * p * q + _fft_flops(p, q))
+        if path == "mirror":  # the fused CPU path over the mirror period: every transform point is read
+            p, q = bank.size
+            fft = _fft_flops(p, q) + bank.n_channels * (6 * p * q + _fft_flops(p, q))
             return int(fft + 4 * kern.shape[0] * n * n + nn)  # + the views combined, abs, max per filter
         f = fft_size(n + 2 * (kern.shape[-1] // 2))
         packed = (kern.shape[0] + 1) // 2

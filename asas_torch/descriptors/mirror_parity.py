@@ -8,9 +8,9 @@ A cell mirror-padded without repeating its edge (torch ``"reflect"``, scipy
 the column offset). The correlation of the even extension with each part
 has that part's parity. It is therefore fixed by its values on the cell,
 and it is a product of real matrices on the cell's ``h x w`` frequencies
-(a type-I cosine transform for even, sine for odd)::
+(a type-I cosine transform ``A_+`` for even, sine ``A_-`` for odd)::
 
-    E = F_h x F_w^T                      (the extension's spectrum, real)
+    E = A_+^h x (A_+^w)^T                (the extension's spectrum, real)
     c_pq = A_p^h (E * H_pq) (A_q^w)^T    (H_pq: the part's spectrum, real)
 
 This is the mirror-border correlation exactly, with no 2x period and no
@@ -66,19 +66,26 @@ def _spectrum(part: np.ndarray, parity: tuple, period: tuple, h: int, w: int) ->
     return real / (period[0] * period[1])
 
 
-def _forward(n: int) -> np.ndarray:
-    """``(n, n)``: the even extension's spectrum along one axis, ``F[u, i]``."""
-    period = 2 * (n - 1)
+def _transform(n: int, parity: int) -> np.ndarray:
+    """``(n, n)``: the type-I cosine (even) or sine (odd) transform along
+    one axis of ``n`` pixels, ``T[i, u] = w_u cos|sin(2 pi i u / (2 (n - 1)))``
+    with ``w`` 1 at both ends and 2 between. The cosine one is both the even
+    extension's spectrum (``E = T x T^T``) and, with the ``1 / (P Q)`` of
+    :func:`_spectrum`, the inverse of an even axis; the sine one the inverse
+    of an odd axis."""
     weight = np.where((np.arange(n) == 0) | (np.arange(n) == n - 1), 1.0, 2.0)
-    return np.cos(2 * np.pi * np.outer(np.arange(n), np.arange(n)) / period) * weight[None, :]
-
-
-def _inverse(n: int, parity: int) -> np.ndarray:
-    """``(n, n)``: the inverse cosine (even) or sine (odd) transform, ``A[i, u]``."""
-    period = 2 * (n - 1)
-    weight = np.where((np.arange(n) == 0) | (np.arange(n) == n - 1), 1.0, 2.0)
-    angle = 2 * np.pi * np.outer(np.arange(n), np.arange(n)) / period
+    angle = 2 * np.pi * np.outer(np.arange(n), np.arange(n)) / (2 * (n - 1))
     return (np.cos(angle) if parity == 1 else np.sin(angle)) * weight[None, :]
+
+
+def _sign(part: np.ndarray, known: np.ndarray) -> float:
+    """``1`` or ``-1`` where ``part`` is ``known`` or its negative (to 1e-10), else ``0``."""
+    tol = 1e-10 * np.abs(known).max()
+    return 1.0 if np.abs(part - known).max() <= tol else -1.0 if np.abs(part + known).max() <= tol else 0.0
+
+
+#: The buffers of one sub-batch: the spectra products, the first GEMM pass, the parts.
+_BUFFERS = 3
 
 
 class ParityBank:
@@ -113,8 +120,7 @@ class ParityBank:
             use = []
             for par, part in _parts(k).items():
                 for i, known in enumerate(found[par]):
-                    tol = 1e-10 * np.abs(known).max()
-                    sign = 1.0 if np.abs(part - known).max() <= tol else -1.0 if np.abs(part + known).max() <= tol else 0
+                    sign = _sign(part, known)
                     if sign:
                         use.append((par, i, sign))
                         break
@@ -124,12 +130,12 @@ class ParityBank:
             if len(use) > 2:
                 raise ValueError(f"ParityBank: kernel {q} has {len(use)} parity parts; at most 2 are supported")
             uses.append(use)
-        self.groups, first = [], {}
+        self.groups, first, self.n_components = [], {}, 0
         for par in PARITIES:
             if found[par]:
-                first[par] = sum(c for _, _, c in self.groups)
+                first[par] = self.n_components
                 self.groups.append((par, first[par], len(found[par])))
-        self.n_components = sum(c for _, _, c in self.groups)
+                self.n_components += len(found[par])
         self.parts = np.zeros((self.n_kernels, 2), np.int64)
         self.signs = np.zeros((self.n_kernels, 2))
         for q, use in enumerate(uses):
@@ -144,8 +150,7 @@ class ParityBank:
         self._sums = np.array([p.sum() if abs(p.sum()) > 1e-12 * np.abs(p).sum() else 0.0 for p in parts])
         self.constant_parts = np.flatnonzero(self._sums)
         self._spectra = np.stack([_spectrum(part, par, period, h, w) for par in PARITIES for part in found[par]])
-        self._matrices = {"fh": _forward(h), "fw": _forward(w),
-                          **{f"ah{p}": _inverse(h, p) for p in (1, -1)}, **{f"aw{p}": _inverse(w, p) for p in (1, -1)}}
+        self._matrices = {f"a{axis}{p}": _transform(n, p) for axis, n in (("h", h), ("w", w)) for p in (1, -1)}
         self._on: dict = {}
 
     def tensors(self, device, dtype) -> dict:
@@ -160,7 +165,7 @@ class ParityBank:
     def bytes_per_cell(self, double: bool = False) -> int:
         """Bytes of the products of one cell (the spectra products, the first
         pass and the components), for sub-batching."""
-        return 3 * self.n_components * self.size[0] * self.size[1] * (8 if double else 4)
+        return _BUFFERS * self.n_components * self.size[0] * self.size[1] * (8 if double else 4)
 
     def flops_per_cell(self) -> int:
         """Multiply-adds x 2 of the transforms (forward and every component's
@@ -171,9 +176,8 @@ class ParityBank:
 
 def parity_work(bank: ParityBank, n_cells: int, device="cpu", double: bool = False) -> torch.Tensor:
     """A reusable buffer for :func:`parity_components` of up to ``n_cells`` cells."""
-    h, w = bank.size
-    return torch.empty(3 * bank.n_components * n_cells * h * w, dtype=torch.float64 if double else torch.float32,
-                       device=device)
+    dtype = torch.float64 if double else torch.float32
+    return torch.empty(n_cells * bank.bytes_per_cell(double) // dtype.itemsize, dtype=dtype, device=device)
 
 
 def parity_components(x: torch.Tensor, bank: ParityBank, work: torch.Tensor | None = None) -> torch.Tensor:
@@ -192,10 +196,11 @@ def parity_components(x: torch.Tensor, bank: ParityBank, work: torch.Tensor | No
     size = bank.n_components * b * h * w
     if work is None:
         work = parity_work(bank, b, x.device, dtype == torch.float64)
-    if work.dtype != dtype or work.numel() < 3 * size:
-        raise ValueError(f"parity_components: work must hold {3 * size} {dtype} values, got {work.numel()} {work.dtype}")
+    if work.dtype != dtype or work.numel() < _BUFFERS * size:
+        raise ValueError(f"parity_components: work must hold {_BUFFERS * size} {dtype} values, "
+                         f"got {work.numel()} {work.dtype}")
     shape = (bank.n_components, b, h, w)
-    products, first_pass, out = (work[i * size:(i + 1) * size].view(shape) for i in range(3))
+    products, first_pass, out = (work[i * size:(i + 1) * size].view(shape) for i in range(_BUFFERS))
     m = bank.tensors(x.device, dtype)
     # The transforms run on the cell less its mean, whose response (the
     # part's sum times the mean) is added back: a constant has the largest
@@ -204,7 +209,7 @@ def parity_components(x: torch.Tensor, bank: ParityBank, work: torch.Tensor | No
     # without it, 4e-7 with it).
     cell = x[:, 0].to(dtype)
     mean = cell.mean((-2, -1))
-    spec = m["fh"] @ (cell - mean[:, None, None]) @ m["fw"].T  # (B, h, w)
+    spec = m["ah1"] @ (cell - mean[:, None, None]) @ m["aw1"].T  # (B, h, w): the even extension's spectrum
     for (p, q), first, count in bank.groups:
         sl = slice(first, first + count)
         # (count, B, h, w) contiguous: each pass is one batched GEMM

@@ -124,7 +124,7 @@ class MR8:
         than the padded one; a named path falls back the same way where it
         does not apply (kernels larger than the mirror period)."""
         check_option("filtering", filtering, FILTERINGS)
-        if filtering in ("auto", "parity") and (filtering == "parity" or max(h, w) <= PARITY_MAX_SIDE):
+        if filtering == "parity" or (filtering == "auto" and max(h, w) <= PARITY_MAX_SIDE):
             bank = self.parity_bank(h, w)
             if bank is not None:
                 return "parity", bank
@@ -389,18 +389,17 @@ class Textons(Descriptor):
 
         h, w = cells.shape[-2:]
         path, bank = self.mr8.fused_path(h, w, self.filtering)
-        fb = bank.fft if path == "mirror" else bank
         n_oriented = 2 * len(self.scales) * self.mr8.n_orientations
         dtype = torch.float64 if cells.dtype == torch.float64 else torch.float32
         hist = torch.empty((cells.shape[0], self.n_textons), dtype=dtype)  # one buffer (see mr8_texton_histograms)
         double = dtype == torch.float64
-        per_cell = fb.bytes_per_cell(double)
+        per_cell = bank.bytes_per_cell(double)
         budget = (_PARITY_BUDGET if path == "parity" else _FUSED_BUDGET) * torch.get_num_threads()
         n_work = min(cells.shape[0], batch_size(per_cell, budget))
         if path == "parity":
             work = parity_work(bank, n_work, "cpu", double)
         else:
-            work = fft_work(fb, n_work, "cpu", double)
+            work = fft_work(bank.fft if path == "mirror" else bank, n_work, "cpu", double)
         for sl in memory_batches(cells.shape[0], per_cell, budget):
             if path == "parity":
                 comp = parity_components(cells[sl], bank, work)
@@ -411,7 +410,7 @@ class Textons(Descriptor):
                 mr8_mirror_histograms(packed, h, w, bank.transform, bank.weights, n_oriented,
                                       self.mr8.n_orientations, self.textons, out=hist[sl])
             else:
-                packed, rows, cols = correlate_fft_packed(cells[sl], fb, work=work)
+                packed, rows, cols = correlate_fft_packed(cells[sl], bank, work=work)
                 mr8_texton_histograms(packed, rows, cols, n_oriented, self.mr8.n_orientations, self.textons,
                                       out=hist[sl])
         return hist.to(cells.dtype)

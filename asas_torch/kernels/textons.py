@@ -267,6 +267,13 @@ def _mirror_parallel(rows, h, w, tr, grp, signed, va, vb, wa, wb, textons, half_
                      out)
 
 
+def _response_of(f: np.ndarray, n_oriented: int, n_orient: int) -> np.ndarray:
+    """The MR8 response (Gaussian, LoG, max |edge| per scale, max |bar| per
+    scale) that each filter ``f`` of the bank (order of
+    :func:`asas_torch.descriptors.filters.mr8_bank`) goes to."""
+    return np.where(f < n_oriented, 2 + f // n_orient, f - n_oriented)
+
+
 @lru_cache(maxsize=16)
 def _mirror_layout(transform: bytes, weights: bytes, n_oriented: int, n_orient: int, dtype: str) -> tuple:
     """The kernel's per-filter arrays, sorted by transform (built once per
@@ -278,7 +285,7 @@ def _mirror_layout(transform: bytes, weights: bytes, n_oriented: int, n_orient: 
     wts = np.frombuffer(weights, np.float64).reshape(len(tr), 4)
     f = np.arange(len(tr))
     order = np.argsort(tr, kind="stable")  # filters grouped by transform
-    group = np.where(f < n_oriented, 2 + f // n_orient, f - n_oriented)
+    group = _response_of(f, n_oriented, n_orient)
     va, vb = np.zeros(len(tr), np.int64), np.zeros(len(tr), np.int64)
     wa, wb = np.zeros(len(tr), dtype), np.zeros(len(tr), dtype)
     for i, row in enumerate(wts[order]):
@@ -336,7 +343,11 @@ def _cell_parity(comp, c, ia, ib, sa, sb, grp, signed, textons, half_sq, resp, f
     # comp: (C, B, h * w) the parity components; filter f is
     # sa[f] * comp[ia[f]] + sb[f] * comp[ib[f]], MR8 response grp[f], signed
     # or the maximum of |.| (out of place through fold, which vectorises:
-    # see _cell_mirror). resp, best, label as in _cell_textons. (Tiles of
+    # see _cell_mirror). The loop is _cell_mirror's, written out in both:
+    # one shared njit helper made the mirror kernel 10-25 % slower
+    # (alternated, one thread: 378-415 against 332-350 us a cell; with
+    # inline="always" 363-533 against 322-363), the parity one unchanged.
+    # resp, best, label as in _cell_textons. (Tiles of
     # 256 or 512 pixels, to keep resp in the level-1 cache through the
     # nearest texton, measured no faster: 181-390 against 185-190 us a
     # cell, one thread.)
@@ -406,7 +417,7 @@ def mr8_parity_histograms(components: torch.Tensor, parts: np.ndarray, signs: np
         raise ValueError(f"mr8_parity_histograms: expected {n_oriented} oriented filters in groups of {n_orient} "
                          f"and 2 more, each summing parts of the {c} components; got parts of shape {parts.shape}")
     f = np.arange(n_oriented + 2)
-    grp = np.where(f < n_oriented, 2 + f // n_orient, f - n_oriented)
+    grp = _response_of(f, n_oriented, n_orient)
     sg = np.asarray(signs, comp.dtype)
     t, half_sq, out, counts = _prepare("mr8_parity_histograms", comp, textons, out, n_cells=b)
     # Parallel from one cell per thread, as for mr8_mirror_histograms (a
