@@ -63,6 +63,9 @@ VARIANTS = {
     "energy+cell+mean": {"arch": "energy", "input_norm": "cell+mean"},
     "cell+scale": {"input_norm": "cell", "augment": ("flip", "rot90", "photometric", "scale")},
     "cell+mixup0.2": {"input_norm": "cell", "mixup": 0.2},
+    "cell+ema": {"input_norm": "cell", "ema": 0.98},
+    "cell+wd0.05": {"input_norm": "cell", "weight_decay": 0.05},
+    "cell+all": {"input_norm": "cell", "augment": ("flip", "rot90", "photometric", "noise", "blur", "scale")},
 }
 PROTOCOLS = ("sol", "sol-range")
 

@@ -11,7 +11,11 @@ second round): the SVM and k-NN + adaptive IT on GIST, on Textons and on
 fused HOG + GIST + Textons, gradient-boosted trees and logistic regression
 (scikit-learn) on that fused block, and the CNN variant ``baseline``
 (``cnn_dataset``: standardised over the training cells as a whole) with the
-same three seeds. The probabilities (``predict_proba``, as ``asas eval``'s
+same three seeds; in a third round, the CNN trained by six other recipes of
+``scripts/cnn_variants.py`` (dropout 0.5, weight averaging, weight decay
+0.05, mixup, scale augmentation, noise + blur + scale augmentation; seed 0
+each), whose mean with ``cnn`` is ``cnn_recipes``, a recipe ensemble of
+seven networks. The probabilities (``predict_proba``, as ``asas eval``'s
 ``method_probas`` gives them) of every test cell are cached, so the report
 needs no retraining. Ensembles are equal-weight averages of the members'
 probabilities, or majority votes (no weight is tuned), scored like every
@@ -81,6 +85,11 @@ SKLEARN_MEMBERS = {"hgb_hog_gist_textons": "hog_gist_textons", "logreg_hog_gist_
 CNN_MEMBERS = {"cnn": "cell", "cnn_dataset": "baseline"}
 #: Seeds of the CNN; ``cnn_seeds`` (``_tta``) is the mean of their softmax.
 CNN_SEEDS = (0, 1, 2)
+#: The third round: the default CNN trained by other recipes of
+#: ``scripts/cnn_variants.py`` (seed 0 each); ``cnn_recipes`` (``_tta``) is the
+#: mean softmax of ``cnn`` and these, a recipe ensemble.
+RECIPE_MEMBERS = {"cnn_drop0.5": "cell+drop0.5", "cnn_ema": "cell+ema", "cnn_wd0.05": "cell+wd0.05",
+                  "cnn_mixup0.2": "cell+mixup0.2", "cnn_scale": "cell+scale", "cnn_all": "cell+all"}
 LABELS = {"cnn": "CNN", "cnn_tta": "CNN TTA", "cnn_seeds": "CNN x3 seeds", "cnn_seeds_tta": "CNN x3 seeds TTA", "svm_hog": "SVM(hog)", "svm_hog_textons": "SVM(hog+textons)",
           "knn_it_hog": "k-NN+IT(hog)", "svm_gist": "SVM(gist)", "svm_textons": "SVM(textons)",
           "svm_hog_gist_textons": "SVM(hog+gist+textons)", "knn_it_gist": "k-NN+IT(gist)",
@@ -88,7 +97,9 @@ LABELS = {"cnn": "CNN", "cnn_tta": "CNN TTA", "cnn_seeds": "CNN x3 seeds", "cnn_
           "hgb_hog_gist_textons": "boosted trees(hog+gist+textons)",
           "logreg_hog_gist_textons": "logistic regression(hog+gist+textons)",
           "cnn_dataset": "CNN-dataset", "cnn_dataset_tta": "CNN-dataset TTA", "cnn_dataset_seeds": "CNN-dataset x3 seeds",
-          "cnn_dataset_seeds_tta": "CNN-dataset x3 seeds TTA"}
+          "cnn_dataset_seeds_tta": "CNN-dataset x3 seeds TTA",
+          "cnn_recipes": "CNN x7 recipes", "cnn_recipes_tta": "CNN x7 recipes TTA", "cnn_seed1": "CNN seed 1",
+          **{m: f"CNN {v}" for m, v in RECIPE_MEMBERS.items()}}
 #: Single methods, the equal-weight averages of probabilities ("mean") and
 #: majority votes of the members' argmax (ties to the larger mean
 #: probability; "vote": free of the members' probability scales).
@@ -109,7 +120,10 @@ ROWS = [("mean", m) for m in [
     ("cnn_seeds_tta", "svm_textons", "knn_it_hog"), ("cnn_seeds_tta", "logreg_hog_gist_textons"),
     ("cnn_seeds_tta", "hgb_hog_gist_textons", "knn_it_hog"), ("cnn_seeds_tta", "cnn_dataset_seeds_tta"),
     ("cnn_seeds_tta", "cnn_dataset_seeds_tta", "knn_it_hog"),
-    ("cnn_seeds_tta", "cnn_dataset_seeds_tta", "svm_hog_gist_textons", "knn_it_hog")]] + [
+    ("cnn_seeds_tta", "cnn_dataset_seeds_tta", "svm_hog_gist_textons", "knn_it_hog"),
+    # the third round: a recipe ensemble of the CNN
+    ("cnn_recipes",), ("cnn_recipes_tta",), ("cnn_recipes", "svm_hog"), ("cnn_recipes_tta", "svm_hog"),
+    ("cnn_recipes_tta", "cnn_seeds_tta", "svm_hog")]] + [
     ("vote", ("cnn", "svm_hog", "svm_hog_textons")), ("vote", ("cnn_tta", "svm_hog", "svm_hog_textons")),
     ("vote", ("cnn", "svm_hog", "svm_hog_textons", "knn_it_hog"))]
 
@@ -178,25 +192,31 @@ def run_fold(train: LabelledCells, test: LabelledCells, out: Path, epochs: int |
         for m in sk:
             _save(out / f"{m}.npz", *_sklearn_member(m, d_tr, train.labels, d_te))
         print(f"  {name}: {time.perf_counter() - t0:.0f} s", flush=True)
-    for member, variant in CNN_MEMBERS.items():
-        for seed in CNN_SEEDS:
-            tag = "" if seed == 0 else f"_seed{seed}"
-            if (out / f"{member}_tta{tag}.npz").exists():
-                continue
-            computed = True
-            params = dict(cnn_variants.VARIANTS[variant], **({"epochs": epochs} if epochs else {}))
-            clf, fit_s = cnn_variants._fit(train, params, seed=seed)
-            info = {"fit_s": fit_s, "best_epoch": clf.best_epoch_, "epochs_run": clf.epochs_run_}
-            for tta in (False, True):
-                clf.tta = tta
-                proba = clf.predict_proba(test.cells).detach()
-                _save(out / f"{member}{'_tta' if tta else ''}{tag}.npz", proba.argmax(1), proba, info=json.dumps(info))
-            print(f"  {member} seed {seed}: fit {fit_s:.0f} s, best epoch {clf.best_epoch_} of {clf.epochs_run_}",
-                  flush=True)
-        for tta in ("", "_tta"):  # the seeds' mean, a member of its own
-            seeds = [np.load(out / f"{member}{tta}{'' if s == 0 else f'_seed{s}'}.npz")["proba"] for s in CNN_SEEDS]
-            mean = np.mean(seeds, axis=0)
-            _save(out / f"{member}_seeds{tta}.npz", mean.argmax(1), mean)
+    trainings = [(m, v, s) for m, v in CNN_MEMBERS.items() for s in CNN_SEEDS]
+    trainings += [(m, v, 0) for m, v in RECIPE_MEMBERS.items()]
+    for member, variant, seed in trainings:
+        tag = "" if seed == 0 else f"_seed{seed}"
+        if (out / f"{member}_tta{tag}.npz").exists():
+            continue
+        computed = True
+        params = dict(cnn_variants.VARIANTS[variant], **({"epochs": epochs} if epochs else {}))
+        clf, fit_s = cnn_variants._fit(train, params, seed=seed)
+        info = {"fit_s": fit_s, "best_epoch": clf.best_epoch_, "epochs_run": clf.epochs_run_}
+        for tta in (False, True):
+            clf.tta = tta
+            proba = clf.predict_proba(test.cells).detach()
+            _save(out / f"{member}{'_tta' if tta else ''}{tag}.npz", proba.argmax(1), proba, info=json.dumps(info))
+        print(f"  {member} seed {seed}: fit {fit_s:.0f} s, best epoch {clf.best_epoch_} of {clf.epochs_run_}",
+              flush=True)
+    # The seed ensembles and the recipe ensemble: members of their own.
+    ensembles = {f"{m}_seeds": [m + ("" if s == 0 else f"_seed{s}") for s in CNN_SEEDS] for m in CNN_MEMBERS}
+    ensembles["cnn_recipes"] = ["cnn", *RECIPE_MEMBERS]
+    for name, parts in ensembles.items():
+        for tta in ("", "_tta"):
+            # a member file is <member>[_tta][_seed<s>]
+            files = [p.replace("_seed", f"{tta}_seed") if "_seed" in p else p + tta for p in parts]
+            mean = np.mean([np.load(out / f"{f}.npz")["proba"] for f in files], axis=0)
+            _save(out / f"{name}{tta}.npz", mean.argmax(1), mean)
     return computed
 
 
@@ -245,7 +265,8 @@ def score(fold_dirs) -> dict:
 ORACLE = [("cnn", "svm_hog"), ("cnn_tta", "svm_hog"), ("cnn_tta", "svm_hog_textons"),
           ("cnn_tta", "svm_hog", "svm_hog_textons"), ("cnn_tta", "svm_hog", "svm_hog_textons", "knn_it_hog"),
           ("cnn_seeds_tta", "svm_hog", "svm_hog_textons", "knn_it_hog"),
-          ("cnn_seeds_tta", "cnn_dataset_seeds_tta", "svm_hog_gist_textons", "knn_it_hog")]
+          ("cnn_seeds_tta", "cnn_dataset_seeds_tta", "svm_hog_gist_textons", "knn_it_hog"),
+          ("cnn_recipes_tta", "cnn_seeds_tta", "svm_hog", "knn_it_hog")]
 
 
 def oracle(fold_dirs, members, steps: int = 10) -> dict | None:
@@ -266,7 +287,8 @@ def oracle(fold_dirs, members, steps: int = 10) -> dict | None:
     return best
 
 
-PAIRS = [("cnn", "svm_hog"), ("cnn", "svm_hog_textons"), ("svm_hog", "svm_hog_textons"), ("cnn", "knn_it_hog")]
+PAIRS = [("cnn", "svm_hog"), ("cnn", "svm_hog_textons"), ("svm_hog", "svm_hog_textons"), ("cnn", "knn_it_hog"),
+         ("cnn", "cnn_seed1"), ("cnn", "cnn_drop0.5"), ("cnn", "cnn_all")]
 
 
 def error_overlap(fold_dirs, a: str, b: str) -> dict | None:
@@ -327,6 +349,7 @@ NEEDS = {"cnn": {"CNN": 1}, "cnn_tta": {"CNN TTA": 1}, "cnn_seeds": {"CNN": len(
          "knn_it_hog": {"descriptor hog": 1, "k-NN on hog": 1},
          "cnn_dataset": {"CNN-dataset": 1}, "cnn_dataset_tta": {"CNN-dataset TTA": 1},
          "cnn_dataset_seeds": {"CNN-dataset": len(CNN_SEEDS)}, "cnn_dataset_seeds_tta": {"CNN-dataset TTA": len(CNN_SEEDS)},
+         "cnn_recipes": {"CNN": 1 + len(RECIPE_MEMBERS)}, "cnn_recipes_tta": {"CNN TTA": 1 + len(RECIPE_MEMBERS)},
          **{f"svm_{d}": {f"descriptor {d}": 1, f"SVM on {d}": 1} for d in ("gist", "textons", "hog_gist_textons")}}
 
 
@@ -400,7 +423,10 @@ def write_report(results: dict, protos: dict, rates: dict, oracles: dict, overla
              "second round: SVM and k-NN + adaptive IT on GIST, Textons and fused HOG + GIST + Textons, "
              "scikit-learn's gradient-boosted trees (300 rounds, learning rate 0.05) and logistic regression "
              "(C = 0.1) on the fused block with class-balanced weights, and the CNN standardised over the "
-             "training cells as a whole (`CNN-dataset`, the `baseline` variant, the same seeds). Ensembles `A + B` average the members' `predict_proba` with equal weights (no "
+             "training cells as a whole (`CNN-dataset`, the `baseline` variant, the same seeds); in a third round, "
+             "`CNN x7 recipes`: the mean softmax of `CNN` and six networks trained by other recipes of "
+             "`scripts/cnn_variants.py` (seed 0 each: dropout 0.5, weight averaging, weight decay 0.05, mixup, "
+             "scale augmentation, noise + blur + scale augmentation). Ensembles `A + B` average the members' `predict_proba` with equal weights (no "
              "weight or temperature tuned on anything; the SVM's softmax of decision values is far less "
              "peaked than the CNN's softmax, so the CNN weighs more where it is sure); `vote of` rows take the "
              "members' majority (ties to the larger mean probability), free of those scales. Every row, single methods included, predicts the argmax of its "

@@ -123,11 +123,31 @@ def test_tta_is_the_mean_softmax_over_the_eight_symmetries():
     ("dropout", 1.0, r"dropout must be in \[0, 1\), got 1.0"),
     ("label_smoothing", -0.1, r"label_smoothing must be in \[0, 1\), got -0.1"),
     ("mixup", -0.2, r"mixup must be >= 0 \(0: off\), got -0.2"),
+    ("ema", 1.0, r"ema must be in \[0, 1\) \(0: off\), got 1.0"),
     ("arch", "vit", r"arch: 'vit' is not one of resnet, energy"),
 ])
 def test_bad_options_are_named(field, value, message):
     with pytest.raises(ValueError, match=message):
         CNNClassifier(epochs=1, **{field: value}).fit(*_stripes_vs_noise(4, seed=0))
+
+
+def test_weight_average_follows_the_weights_and_is_kept():
+    """ema: a decay near 0 averages nothing (the network of ema = 0, up to
+    rounding); a real decay keeps other weights, reproducibly, with and
+    without a validation split; the checkpoint records it."""
+    x, y = _stripes_vs_noise(8, seed=0)
+    for val in (0.2, 0.0):
+        kw = dict(epochs=3, width=4, seed=0, val_fraction=val)
+        plain = CNNClassifier(**kw).fit(x, y)
+        near0 = CNNClassifier(ema=1e-12, **kw).fit(x, y)
+        for a, b in zip(plain.model_.parameters(), near0.model_.parameters()):
+            torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+        e1 = CNNClassifier(ema=0.5, **kw).fit(x, y)
+        e2 = CNNClassifier(ema=0.5, **kw).fit(x, y)
+        assert torch.equal(e1.predict_proba(x), e2.predict_proba(x))
+        diff = max(float((a - b).detach().abs().max()) for a, b in zip(plain.model_.parameters(),
+                                                                   e1.model_.parameters()))
+        assert diff > 1e-4
 
 
 def test_label_smoothing_changes_training_and_strong_photometric_stays_in_range():
@@ -308,9 +328,10 @@ def test_checkpoint_round_trip(fitted, synthetic, tmp_path):
 
 def test_checkpoint_keeps_the_input_norm_and_tta(synthetic, tmp_path):
     clf = CNNClassifier(epochs=1, width=4, seed=0, input_norm="cell+mean", tta=True, label_smoothing=0.1,
-                        mixup=0.4).fit(synthetic.cells, synthetic.labels, 3)
+                        mixup=0.4, ema=0.9).fit(synthetic.cells, synthetic.labels, 3)
     loaded = CNNClassifier.load(clf.save(tmp_path / "cell.ckpt"))
-    assert (loaded.input_norm, loaded.tta, loaded.label_smoothing, loaded.mixup) == ("cell+mean", True, 0.1, 0.4)
+    assert (loaded.input_norm, loaded.tta, loaded.label_smoothing, loaded.mixup, loaded.ema) == (
+        "cell+mean", True, 0.1, 0.4, 0.9)
     assert torch.equal(loaded.predict_proba(synthetic.cells), clf.predict_proba(synthetic.cells))
 
 
@@ -321,10 +342,11 @@ def test_checkpoint_from_before_the_input_norm_loads_as_it_was_trained(synthetic
         synthetic.cells, synthetic.labels, 3)
     payload = load_checked(old.save(tmp_path / "new.ckpt"), "CNN checkpoint")
     payload.pop("content_sha256", None)
-    for key in ("input_norm", "dropout", "label_smoothing", "tta", "arch", "mixup"):
+    for key in ("input_norm", "dropout", "label_smoothing", "tta", "arch", "mixup", "ema"):
         del payload["params"][key]  # what a checkpoint written before them holds
     loaded = CNNClassifier.load(save_checked(payload, tmp_path / "old.ckpt", "CNN checkpoint"))
-    assert (loaded.input_norm, loaded.tta, loaded.arch, loaded.mixup) == ("dataset", False, "resnet", 0.0)
+    assert (loaded.input_norm, loaded.tta, loaded.arch, loaded.mixup, loaded.ema) == (
+        "dataset", False, "resnet", 0.0, 0.0)
     assert torch.equal(loaded.predict_proba(synthetic.cells), old.predict_proba(synthetic.cells))
 
 

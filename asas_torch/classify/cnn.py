@@ -112,6 +112,10 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
             2018: each training cell blended with another cell of its
             batch, the loss blended alike; one draw per batch, seeded);
             0: off (the default).
+        ema: the per-step decay of an exponential moving average of the
+            weights (Polyak averaging; 0.98 weighs about the last 50
+            steps): validation, the kept best epoch and the returned
+            network use the averaged weights; 0: off (the default).
 
     Example:
         >>> cells = torch.rand(64, 1, 32, 32); labels = torch.arange(64) % 2
@@ -140,6 +144,7 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
         tta: bool = False,
         arch: str = "resnet",
         mixup: float = 0.0,
+        ema: float = 0.0,
     ):
         self.epochs = epochs
         self.batch_size = batch_size
@@ -159,6 +164,7 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
         self.tta = tta
         self.arch = arch
         self.mixup = mixup
+        self.ema = ema
 
     def fit(self, cells: torch.Tensor, labels, n_classes: int | None = None, groups: Sequence | None = None,
             classes: Sequence[str] | None = None, preprocess_config: dict | None = None,
@@ -190,6 +196,8 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
             raise ValueError(f"label_smoothing must be in [0, 1), got {self.label_smoothing}")
         if not 0 <= self.mixup:
             raise ValueError(f"mixup must be >= 0 (0: off), got {self.mixup}")
+        if not 0 <= self.ema < 1:
+            raise ValueError(f"ema must be in [0, 1) (0: off), got {self.ema}")
         cells = check_cells(cells)
         labels = torch.as_tensor(np.asarray(labels), dtype=torch.long)
         if labels.shape != (cells.shape[0],):
@@ -206,7 +214,8 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
             weight_decay=self.weight_decay, class_weight=self.class_weight, width=self.width, augment=self.augment,
             val_fraction=self.val_fraction, patience=self.patience, lr_patience=self.lr_patience, seed=self.seed,
             log_dir=self.log_dir, input_norm=self.input_norm, dropout=float(self.dropout),
-            label_smoothing=float(self.label_smoothing), arch=self.arch, mixup=float(self.mixup))
+            label_smoothing=float(self.label_smoothing), arch=self.arch, mixup=float(self.mixup),
+            ema=float(self.ema))
         self.model_ = trained.model
         self._set_classes(n_classes, classes)
         self.cell_size_ = int(cells.shape[-1])
@@ -365,7 +374,7 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
                        "patience": int(self.patience), "lr_patience": int(self.lr_patience), "seed": int(self.seed),
                        "input_norm": self.input_norm, "dropout": float(self.dropout),
                        "label_smoothing": float(self.label_smoothing), "tta": bool(self.tta), "arch": self.arch,
-                       "mixup": float(self.mixup)},
+                       "mixup": float(self.mixup), "ema": float(self.ema)},
             "training": {"best_epoch": self.best_epoch_, "epochs_run": self.epochs_run_,
                          "val_balanced_accuracy": self.val_score_, "n_val": self.n_val_},
             "provenance": dict(provenance or {}),
@@ -398,7 +407,7 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
                   val_fraction=p["val_fraction"], patience=p["patience"], lr_patience=p["lr_patience"],
                   seed=p["seed"], input_norm=p.get("input_norm", "dataset"), dropout=p.get("dropout", 0.2),
                   label_smoothing=p.get("label_smoothing", 0.0), tta=p.get("tta", False),
-                  arch=p.get("arch", "resnet"), mixup=p.get("mixup", 0.0))
+                  arch=p.get("arch", "resnet"), mixup=p.get("mixup", 0.0), ema=p.get("ema", 0.0))
         if clf.arch not in ARCHITECTURES:
             raise CheckpointError(f"{path}: CNN checkpoint arch {clf.arch!r} is not one of {', '.join(ARCHITECTURES)}")
         model = ARCHITECTURES[clf.arch](payload["n_classes"], width=payload["width"], dropout=clf.dropout,

@@ -1,9 +1,10 @@
 """The CNN baseline's training loop (Lightning): a validation split grouped
 by sol or source image, class-balanced cross-entropy, AdamW with a plateau
-(or cosine) schedule, early stopping on the validation balanced accuracy,
-and batch-norm statistics recomputed with the final weights. Seeds fix
-initialisation, shuffling, the split and every augmentation draw, so a CPU
-training is reproducible bit for bit."""
+(or cosine) schedule, early stopping on the validation balanced accuracy
+(of a moving average of the weights with ``ema``), and batch-norm
+statistics recomputed with the final weights. Seeds fix initialisation,
+shuffling, the split and every augmentation draw, so a CPU training is
+reproducible bit for bit."""
 
 from __future__ import annotations
 
@@ -61,7 +62,7 @@ def _balanced_accuracy(pred: torch.Tensor, y: torch.Tensor, n_classes: int) -> f
 
 def _lightning_module(model: TerrainCNN, augment: nn.Module, class_weight: torch.Tensor, lr: float,
                       weight_decay: float, n_classes: int, lr_patience: int, epochs: int, validate: bool,
-                      label_smoothing: float = 0.0, mixup: float = 0.0, seed: int = 0):
+                      label_smoothing: float = 0.0, mixup: float = 0.0, seed: int = 0, ema: float = 0.0):
     import lightning as L
 
     class LitTerrainCNN(L.LightningModule):
@@ -77,6 +78,22 @@ def _lightning_module(model: TerrainCNN, augment: nn.Module, class_weight: torch
             # mixup's draws, seeded apart from the augmentation's
             self._mix_rng = np.random.default_rng(seed)
             self._mix_perm = torch.Generator().manual_seed(seed)
+            # Polyak averaging: a copy of the network whose weights follow the
+            # trained ones; validated and kept in their place
+            self.averaged = copy.deepcopy(model).requires_grad_(False) if ema > 0 else None
+
+        def on_train_batch_end(self, outputs, batch, batch_idx):
+            if self.averaged is None:
+                return
+            with torch.no_grad():
+                for a, p in zip(self.averaged.parameters(), self.model.parameters()):
+                    a.lerp_(p, 1.0 - ema)
+                for a, b in zip(self.averaged.buffers(), self.model.buffers()):
+                    a.copy_(b)  # batch-norm statistics: recomputed for the kept weights at the end
+
+        @property
+        def evaluated(self) -> nn.Module:
+            return self.model if self.averaged is None else self.averaged
 
         def training_step(self, batch, batch_idx):
             x, y = batch
@@ -97,7 +114,7 @@ def _lightning_module(model: TerrainCNN, augment: nn.Module, class_weight: torch
 
         def validation_step(self, batch, batch_idx):
             x, y = batch
-            logits = self.model(x)
+            logits = self.evaluated(x)
             self._val.append((logits.argmax(1), y, F.cross_entropy(logits, y, weight=self.class_weight,
                                                                    reduction="sum")))
 
@@ -116,7 +133,7 @@ def _lightning_module(model: TerrainCNN, augment: nn.Module, class_weight: torch
                 return
             if score > self.best_score:
                 self.best_score, self.best_epoch = score, int(self.current_epoch)
-                self.best_state = copy.deepcopy(self.model.state_dict())
+                self.best_state = copy.deepcopy(self.evaluated.state_dict())
 
         def configure_optimizers(self):
             opt = torch.optim.AdamW(self.model.parameters(), lr=lr, weight_decay=weight_decay)
@@ -167,7 +184,8 @@ def train_network(cells: torch.Tensor, labels: torch.Tensor, n_classes: int, gro
                   epochs: int, batch_size: int, lr: float, weight_decay: float, class_weight: str | None,
                   width: int, augment: Sequence[str], val_fraction: float, patience: int, lr_patience: int,
                   seed: int, log_dir: str | None, input_norm: str = "dataset", dropout: float = 0.2,
-                  label_smoothing: float = 0.0, arch: str = "resnet", mixup: float = 0.0) -> TrainedNetwork:
+                  label_smoothing: float = 0.0, arch: str = "resnet", mixup: float = 0.0,
+                  ema: float = 0.0) -> TrainedNetwork:
     """Train a :class:`TerrainCNN` on checked cells ``(B, 1, h, w)`` and
     labels ``(B,)`` (see :class:`~asas_torch.classify.cnn.CNNClassifier` for
     the parameters)."""
@@ -193,7 +211,7 @@ def train_network(cells: torch.Tensor, labels: torch.Tensor, n_classes: int, gro
     model = ARCHITECTURES[arch](n_classes, float(x_tr.mean()), std, width=width, dropout=dropout,
                                 input_norm=input_norm)
     lit = _lightning_module(model, aug, weight, lr, weight_decay, n_classes, lr_patience, epochs, bool(len(va)),
-                            label_smoothing, mixup, seed)
+                            label_smoothing, mixup, seed, ema)
     loader = torch.utils.data.DataLoader(
         torch.utils.data.TensorDataset(x_tr, y_tr), batch_size=batch_size, shuffle=True,
         generator=torch.Generator().manual_seed(seed),
@@ -229,6 +247,8 @@ def train_network(cells: torch.Tensor, labels: torch.Tensor, n_classes: int, gro
         trainer.fit(lit, loader, val_loader)
     if lit.best_state is not None:
         model.load_state_dict(lit.best_state)
+    elif lit.averaged is not None:  # no validation: the averaged weights of the last step
+        model.load_state_dict(lit.averaged.state_dict())
     _recalibrate_batchnorm(model, x_tr, batch_size)
     return TrainedNetwork(model.eval(), lit.best_epoch, int(trainer.current_epoch),
                           lit.best_score if len(va) else None, int(len(va)))
