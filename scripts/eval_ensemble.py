@@ -303,6 +303,44 @@ def error_overlap(fold_dirs, a: str, b: str) -> dict | None:
             "phi": float(np.corrcoef(ea, eb)[0, 1])}
 
 
+#: The ensemble broken down by test sol, and the members whose errors are
+#: counted together there.
+BY_SOL = ("cnn_seeds", "svm_hog")
+BY_SOL_ALL_WRONG = ("cnn_seeds_tta", "svm_hog", "knn_it_hog")
+
+
+def by_sol(fold_dirs, test_sols) -> list[dict] | None:
+    """Per test sol (``test_sols``: each fold's test cells' sols): its cells
+    by class, the :data:`BY_SOL` ensemble's per-class accuracy on them, the
+    share of its cells every member of :data:`BY_SOL_ALL_WRONG` gets wrong,
+    and the pooled score of the protocol without that sol: which sols hold
+    the errors."""
+    members = set(BY_SOL) | set(BY_SOL_ALL_WRONG)
+    if not all((d / f"{m}.npz").exists() for d in fold_dirs for m in members):
+        return None
+    y = np.concatenate([np.load(d / "labels.npy") for d in fold_dirs])
+    sols = np.concatenate([np.asarray(s) for s in test_sols])
+    if len(sols) != len(y):
+        return None
+
+    def argmax(m):
+        return np.concatenate([np.load(d / f"{m}.npz")["proba"] for d in fold_dirs]).argmax(1)
+
+    pred = np.mean([np.concatenate([np.load(d / f"{m}.npz")["proba"] for d in fold_dirs]) for m in BY_SOL],
+                   axis=0).argmax(1)
+    all_wrong = np.logical_and.reduce([argmax(m) != y for m in BY_SOL_ALL_WRONG])
+    rows = []
+    for sol in np.unique(sols):
+        here = sols == sol
+        rest = summarize(confusion_matrix(y[~here], pred[~here], len(CLASSES)), CLASSES)
+        counts = np.bincount(y[here], minlength=len(CLASSES))
+        correct = [float((pred[here & (y == c)] == c).mean()) if counts[c] else None for c in range(len(CLASSES))]
+        rows.append({"sol": int(sol), "counts": counts.tolist(), "per_class": correct,
+                     "all_wrong": float(all_wrong[here].mean()), "n_all_wrong": int(all_wrong[here].sum()),
+                     "without_average": rest["average"], "without_minimum": rest["minimum"]})
+    return rows
+
+
 def speed(cells: LabelledCells, n_cells: int = 512, repeats: int = 5) -> dict:
     """Prediction cells/s of each part on ``n_cells`` test cells of the sol
     split (one process; the parts alternate inside each repetition, the
@@ -409,7 +447,7 @@ def conclusion(results: dict, oracles: dict) -> str:
 
 
 def write_report(results: dict, protos: dict, rates: dict, oracles: dict, overlaps: dict, md_path: Path, command: str,
-                 machine: str = "") -> None:
+                 machine: str = "", sols: dict | None = None) -> None:
     head = "| method | " + " | ".join(f"{p} average | {p} minimum | {p} sand / bedrock / gravel" for p in results)
     cfg = ClassifierConfig()
     lines = ["# Ensembles of the CNN and the SVMs on the sol splits (issue 12)", "",
@@ -472,6 +510,20 @@ def write_report(results: dict, protos: dict, rates: dict, oracles: dict, overla
         lines += [f"| {p} | {LABELS[a]} / {LABELS[b]} | {_pct(o['a_wrong'])} | {_pct(o['b_wrong'])} | "
                   f"{_pct(o['both_wrong'])} | {o['phi']:.2f} |"
                   for p, od in overlaps.items() for (a, b), o in od if o is not None]
+    for p, rows in (sols or {}).items():
+        if not rows:
+            continue
+        total = sum(r["n_all_wrong"] for r in rows)
+        lines += ["", f"By test sol ({p}): each sol's cells (sand / bedrock / gravel), the per-class accuracy of "
+                      f"{row_name('mean', BY_SOL)} on them, the share of them that "
+                      f"{', '.join(LABELS[m] for m in BY_SOL_ALL_WRONG)} all get wrong (of {total} such cells in "
+                      "all), and the pooled score of the protocol without that sol:", "",
+                  "| sol | cells | sand / bedrock / gravel correct | all wrong | average without it | "
+                  "minimum without it |", "|---|---|---|---|---|---|"]
+        lines += [f"| {r['sol']} | {' / '.join(map(str, r['counts']))} | "
+                  + " / ".join(_pct(c) for c in r["per_class"])
+                  + f" | {_pct(r['all_wrong'])} ({r['n_all_wrong']}) | {_pct(r['without_average'])} | "
+                    f"{_pct(r['without_minimum'])} |" for r in rows]
     lines += ["", "## Conclusion", "", conclusion(results, oracles)]
     md_path.write_text("\n".join(lines) + "\n")
 
@@ -497,7 +549,7 @@ def main(argv=None) -> int:
     cache.mkdir(parents=True, exist_ok=True)
     out.mkdir(parents=True, exist_ok=True)
     cells = LabelledCells.from_folder(CellFolder(args.cells, classes=CLASSES))
-    results, protos, oracles, overlaps = {}, {}, {}, {}
+    results, protos, oracles, overlaps, sols = {}, {}, {}, {}, {}
     trained = False
     for proto in protocols:
         pairs, protos[proto] = folds(cells, proto)
@@ -513,6 +565,7 @@ def main(argv=None) -> int:
         protos[proto] += f"; CNN training {sum(fits):.0f} s over {len(fits)} fold(s)"
         oracles[proto] = [(m, oracle(dirs, m)) for m in ORACLE]
         overlaps[proto] = [((a, b), error_overlap(dirs, a, b)) for a, b in PAIRS]
+        sols[proto] = by_sol(dirs, [np.asarray(cells.sols)[te] for _, te in pairs])
     machine_path = cache / "machine.txt"  # where the cached members were trained
     if not args.report and (not machine_path.exists() or trained):
         machine_path.write_text(cpu_name())
@@ -522,11 +575,12 @@ def main(argv=None) -> int:
         speed_path.write_text(json.dumps(speed(cells), indent=1))
     rates = json.loads(speed_path.read_text()) if speed_path.exists() else {}
     command = "python scripts/eval_ensemble.py" + (" --quick" if args.quick else "")
-    write_report(results, protos, rates, oracles, overlaps, out / "ensemble_sol_split.md", command, machine)
+    write_report(results, protos, rates, oracles, overlaps, out / "ensemble_sol_split.md", command, machine, sols)
     (out / "ensemble_sol_split.json").write_text(json.dumps(
         {"protocols": protos, "machine": machine, "results": results, "speed": rates,
          "error_overlap": {p: [{"members": list(m), **(o or {})} for m, o in od] for p, od in overlaps.items()},
-         "oracle": {p: [{"members": list(m), **(o or {})} for m, o in od] for p, od in oracles.items()}}, indent=1))
+         "oracle": {p: [{"members": list(m), **(o or {})} for m, o in od] for p, od in oracles.items()},
+         "by_sol": {"members": list(BY_SOL), "all_wrong_members": list(BY_SOL_ALL_WRONG), **sols}}, indent=1))
     print((out / "ensemble_sol_split.md").read_text())
     return 0
 
