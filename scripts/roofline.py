@@ -132,7 +132,8 @@ def end_to_end(classify_json: Path, rows: list[dict]) -> dict | None:
     if not classify_json.is_file():
         return None
     d = json.loads(classify_json.read_text())
-    out = {}
+    path = classify_json.resolve()
+    out = {"source": str(path.relative_to(ROOT)) if path.is_relative_to(ROOT) else classify_json.name}
     if "archive" in d:
         a = d["archive"]
         out["png"] = {"cells_per_s": a["classify_cells_per_s"], "images_per_s": a["classify_images_per_s"],
@@ -212,7 +213,7 @@ def report(rows, peak, bw, e2e, env) -> str:
         lines.append(f"- {r['stage']}: {r['bytes_note']}")
     if e2e:
         lines += ["", "## Classifying an archive end to end", "",
-                  "From `scripts/bench_classify.py`'s last full run (`docs/results/bench/classify.json`), "
+                  f"From `scripts/bench_classify.py`'s last full run (`{e2e['source']}`), "
                   "worker processes on both cores:", ""]
         if "png" in e2e:
             p = e2e["png"]
@@ -247,11 +248,11 @@ def report(rows, peak, bw, e2e, env) -> str:
         "and in columns): the correlation of the cell's mirror extension with each part is a real cosine or sine "
         "transform of the cell's spectrum, two GEMMs of 50 deep per part, and the 38 filters are sums of 38 parts "
         "(19 MFLOP per cell). That is 3x the FLOPs of the mirror-period FFT it replaced (7 complex 98x98 inverse "
-        "transforms, 7.1 MFLOP counted as 5 n log2 n), but the GEMMs run at 40-50 GFLOP/s per core here and "
-        "torch's FFT of 98 = 2 x 7 x 7 points at about 5: 438 against 1,285 us per cell for the transforms, one "
-        "thread. Per cell on one thread the transforms take about 500 us and the kernel that sums each filter's "
-        "parts, takes the maxima and finds the nearest texton about 180 (docs/descriptors.md). Above 96 pixels "
-        "a side the FFT is kept.",
+        "transforms, 7.1 MFLOP counted as 5 n log2 n), but on the Zen 3 EPYC where it was measured the GEMMs "
+        "ran at 40-50 GFLOP/s per core and torch's FFT of 98 = 2 x 7 x 7 points at about 5: 438 against 1,285 us "
+        "per cell for the transforms, one thread. Per cell on one thread there the transforms took about 500 us "
+        "and the kernel that sums each filter's parts, takes the maxima and finds the nearest texton about 180 "
+        "(docs/descriptors.md). Above 96 pixels a side the FFT is kept.",
         "- **k-NN**: per block of 64 queries and library tile of at most 5,120 rows, one 32-deep GEMM (skinny, so "
         "below peak), then a compiled merge into each query's running k smallest while the tile's distances are "
         "still in cache: memory traffic is the library once per block, and the merge's comparisons are the rest "

@@ -284,6 +284,16 @@ class TestHOGKernel:
             torch.set_num_threads(threads)
         assert torch.equal(one, two)
 
+    def test_chunks_cover_every_cell_once(self):
+        # The parallel kernels' chunks of cells (kernels._common.chunk) for
+        # the counts run() passes: at most one chunk per cell.
+        from asas_torch.kernels._common import chunk
+
+        for n in range(1, 70):
+            for n_chunks in range(1, min(n, 24) + 1):
+                seen = [i for c in range(n_chunks) for i in range(*chunk(c, n, n_chunks))]
+                assert seen == list(range(n)), (n, n_chunks)
+
 
 class TestHOGInvariance:
     def test_rot90_local_ri(self):

@@ -59,7 +59,7 @@ import numba
 import numpy as np
 import torch
 
-from ._common import OPTS, run
+from ._common import OPTS, chunk, run
 
 __all__ = ["hog_histograms", "hog_histograms_separable", "banded_rows_apply", "hog_finish", "RI_CODES"]
 
@@ -165,17 +165,22 @@ def _hog_serial(imgs, widths, cb, sb, scales, out):  # pragma: no cover - compil
 
 
 @numba.njit(parallel=True, **OPTS)
-def _hog_parallel(imgs, widths, cb, sb, scales, out):  # pragma: no cover - compiled
+def _hog_parallel(imgs, widths, cb, sb, scales, out, n_chunks):  # pragma: no cover - compiled
+    # Chunks of cells (run(chunked=True)), each allocating its scratch once:
+    # per cell, the allocations cost 7-9 % of HOG's rate.
     size = 0
     for s in range(len(imgs)):
         size = max(size, imgs[s].shape[1])
-    for i in numba.prange(out.shape[0]):
+    for c in numba.prange(n_chunks):
         dxs = np.empty(size, imgs[0].dtype)
         dys = np.empty(size, imgs[0].dtype)
         ups = np.empty(cb.shape[0], imgs[0].dtype)
         bqs = np.empty(cb.shape[0], imgs[0].dtype)
-        for s in range(len(imgs)):
-            _cell_hist(imgs[s][i], imgs[s].shape[1], widths[s], cb, sb, dxs, dys, ups, bqs, out[i, s], scales[s], False)
+        start, stop = chunk(c, out.shape[0], n_chunks)
+        for i in range(start, stop):
+            for s in range(len(imgs)):
+                _cell_hist(imgs[s][i], imgs[s].shape[1], widths[s], cb, sb, dxs, dys, ups, bqs, out[i, s], scales[s],
+                           False)
 
 
 @numba.njit(**OPTS)
@@ -246,13 +251,16 @@ def _separable_serial(xs, w, plan, starts, weights, cb, sb, scales, size, out): 
 
 
 @numba.njit(parallel=True, **OPTS)
-def _separable_parallel(xs, w, plan, starts, weights, cb, sb, scales, size, out):  # pragma: no cover - compiled
+def _separable_parallel(xs, w, plan, starts, weights, cb, sb, scales, size, out, n_chunks):  # pragma: no cover
+    # Chunks of cells, as _hog_parallel.
     dt = xs.dtype
-    for i in numba.prange(out.shape[0]):
+    for c in numba.prange(n_chunks):
         u, ut, vt = np.empty(size, dt), np.empty(size, dt), np.empty(size, dt)
         dxs, dys = np.empty(size, dt), np.empty(size, dt)
         ups, bqs = np.empty(cb.shape[0], dt), np.empty(cb.shape[0], dt)
-        _separable_cell(xs[i], w, plan, starts, weights, cb, sb, u, ut, vt, dxs, dys, ups, bqs, out[i], scales)
+        start, stop = chunk(c, out.shape[0], n_chunks)
+        for i in range(start, stop):
+            _separable_cell(xs[i], w, plan, starts, weights, cb, sb, u, ut, vt, dxs, dys, ups, bqs, out[i], scales)
 
 
 @lru_cache(maxsize=64)
@@ -342,7 +350,7 @@ def hog_histograms_separable(cells, rows, cols, identity, n_orientations: int, s
     cb, sb = _edges(n_orientations, dtype.str)
     out = np.empty((x.shape[0], len(identity), n_orientations), dtype)
     run(_separable_serial, _separable_parallel, out.shape[0], x.reshape(x.shape[0], -1), x.shape[2],
-        np.asarray(plan, np.int64), starts, weights, cb, sb, np.asarray(scales, np.float64), size, out)
+        np.asarray(plan, np.int64), starts, weights, cb, sb, np.asarray(scales, np.float64), size, out, chunked=True)
     return torch.from_numpy(out)
 
 
@@ -458,5 +466,5 @@ def hog_histograms(images, n_orientations: int, scales) -> torch.Tensor:
     out = np.empty((arrays[0].shape[0], len(arrays), n_orientations), dtype)
     widths = np.asarray([a.shape[2] for a in arrays], dtype=np.int64)
     flat = tuple(a.reshape(a.shape[0], -1) for a in arrays)
-    run(_hog_serial, _hog_parallel, out.shape[0], flat, widths, cb, sb, factors, out)
+    run(_hog_serial, _hog_parallel, out.shape[0], flat, widths, cb, sb, factors, out, chunked=True)
     return torch.from_numpy(out)
