@@ -107,9 +107,10 @@ def descriptor_cost(module, cell_size: int = 50) -> dict:
     return {"flops": float(implemented_ops(module, cell_size)), "bytes": float(moved), "note": note}
 
 
-def knn_cost(n_library: int, dim: int = 32, block: int = 64) -> dict:
+def knn_cost(n_library: int, dim: int = 32, block: int = 256) -> dict:
     """``{"flops", "bytes", "note"}`` per query of the exact k-NN search as
-    run: per block of ``block`` queries, each library tile's distance product
+    run: per block of ``block`` queries (256: the block of a search of many
+    queries, as the benchmarks run it), each library tile's distance product
     and the running top-k merge read the tile while its distances stay in
     cache (:mod:`asas_torch.classify.knn_tiles`), so memory traffic is the
     query and the library once per block."""

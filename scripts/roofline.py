@@ -253,7 +253,7 @@ def report(rows, peak, bw, e2e, env) -> str:
         "per cell for the transforms, one thread. Per cell on one thread there the transforms took about 500 us "
         "and the kernel that sums each filter's parts, takes the maxima and finds the nearest texton about 180 "
         "(docs/descriptors.md). Above 96 pixels a side the FFT is kept.",
-        "- **k-NN**: per block of 64 queries and library tile of at most 5,120 rows, one 32-deep GEMM (skinny, so "
+        "- **k-NN**: per block of 256 queries (64 in a search of under 2,048 on 2 threads) and library tile of at most 5,120 rows, one 32-deep GEMM (skinny, so "
         "below peak), then a compiled merge into each query's running k smallest while the tile's distances are "
         "still in cache: memory traffic is the library once per block, and the merge's comparisons are the rest "
         "of the time.",

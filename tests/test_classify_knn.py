@@ -133,6 +133,38 @@ class TestTiledSearch:
         assert torch.equal(one[1], six[1]) and torch.equal(one[0], six[0])
         assert torch.equal(one[1], _brute64(q, lib, 25)[1])
 
+    def test_large_blocks_give_the_small_blocks_result(self):
+        """A search of many queries takes 256-row blocks; the same queries
+        in searches too small for them (64-row blocks) give the same
+        neighbours and distances, ties to the lower row included."""
+        import asas_torch.classify.knn_tiles as knn_tiles
+
+        g = torch.Generator().manual_seed(12)
+        lib = torch.randint(0, 4, (7000, 6), generator=g).float()  # two tiles, many ties
+        q = torch.randint(0, 4, (2 * knn_tiles._LARGE_BLOCK_ROWS * knn_tiles._LARGE_BLOCKS_PER_THREAD + 37, 6),
+                          generator=g).float()
+        import asas_torch.kernels as kernels
+
+        seen, update = [], kernels.smallest_k_update  # the block sizes the merge gets
+
+        def spy(tile, *args):
+            seen.append(tile.shape[0])
+            return update(tile, *args)
+
+        threads = torch.get_num_threads()
+        try:
+            torch.set_num_threads(2)
+            with pytest.MonkeyPatch.context() as mp:
+                mp.setattr(kernels, "smallest_k_update", spy)
+                big = knn_search(q, lib, 25, exact=False)
+        finally:
+            torch.set_num_threads(threads)
+        assert max(seen) == knn_tiles._LARGE_BLOCK_ROWS
+        parts = [knn_search(q[s:s + 300], lib, 25, exact=False) for s in range(0, len(q), 300)]
+        assert torch.equal(big[1], torch.cat([p[1] for p in parts]))
+        assert torch.equal(big[0], torch.cat([p[0] for p in parts]))
+        assert torch.equal(big[1][:50], _brute64(q[:50], lib, 25)[1])
+
     def test_concurrent_searches_restore_the_thread_count(self):
         """Searches lend torch's threads to their own workers; searches from
         several threads at once give the same results and leave the count

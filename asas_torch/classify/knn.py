@@ -9,8 +9,10 @@ is added back only for the ``k`` winners).
 
 On the CPU (:func:`~asas_torch.kernels.smallest_k_update`) the library is cut
 into tiles of at most 5,120 rows, stored once in the product's layout
-(:class:`PreparedLibrary`). A block of 64 queries times one tile is a
-distance tile of 1.3 MB that stays in the core's cache; the compiled kernel
+(:class:`PreparedLibrary`). A block of 64 queries (256 once every thread
+gets four such blocks) times one tile is a distance tile of 1.3 MB (5.2 MB)
+that stays in the core's cache (L2, or L3 for the large blocks, which read
+each library tile a quarter as often); the compiled kernel
 merges it into each query's running ``k`` smallest before the next tile is
 computed, so no ``(queries, N)`` block goes through memory (at 100,000
 library rows that block was the whole cost). Per query and tile: the minima

@@ -23,6 +23,14 @@ __all__ = ["PreparedLibrary", "tiled_search"]
 #: rows, against 32, 96 and 128 rows and tiles of 2,560 and 10,240.
 _BLOCK_ROWS = 64
 _TILE_ROWS = 5_120
+#: Blocks of this many query rows once every thread gets at least
+#: ``_LARGE_BLOCKS_PER_THREAD`` of them: each library tile is then read once
+#: per 256 queries, not 64 (on a Zen 5 EPYC with 1 MB of L2 per core, 2
+#: threads: +8-11 % at 10,000 and 100,000 library rows, against 64 and 128;
+#: 512 gained nothing more). Smaller searches keep 64-row blocks, so that
+#: a few hundred queries still spread over the threads.
+_LARGE_BLOCK_ROWS = 256
+_LARGE_BLOCKS_PER_THREAD = 4
 #: Strided groups per tile (against 128).
 _TILE_GROUPS = 256
 
@@ -65,8 +73,9 @@ class PreparedLibrary:
 
 
 def tiled_search(queries: torch.Tensor, library: PreparedLibrary, vals: torch.Tensor, idx: torch.Tensor) -> None:
-    """The CPU path: blocks of 64 queries, each against the tiles in turn
-    (one product, then the compiled merge into the running k smallest).
+    """The CPU path: blocks of 64 queries (256 in large searches), each
+    against the tiles in turn (one product, then the compiled merge into the
+    running k smallest).
 
     With several torch threads, each thread takes whole blocks (the product
     on one thread, the kernel serial) from a shared queue: the only
@@ -84,7 +93,8 @@ def tiled_search(queries: torch.Tensor, library: PreparedLibrary, vals: torch.Te
     from asas_torch.kernels import smallest_k_update  # Numba loads only when used
 
     m_rows, dim = queries.shape
-    block = min(m_rows, _BLOCK_ROWS)
+    large = m_rows >= _LARGE_BLOCK_ROWS * _LARGE_BLOCKS_PER_THREAD * max(1, torch.get_num_threads())
+    block = min(m_rows, _LARGE_BLOCK_ROWS if large else _BLOCK_ROWS)
     starts = iter(range(0, m_rows, block))
     lock = threading.Lock()
     vals.fill_(float("inf"))
