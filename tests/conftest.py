@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+import sys
 from pathlib import Path
 
 import pytest
@@ -43,3 +45,23 @@ def pds_root() -> Path:
     if not root.is_dir():
         pytest.skip(f"real PDS products not found at {root}")
     return root
+
+
+@pytest.fixture(scope="session")
+def load_script():
+    """``load_script(name)``: the module ``scripts/<name>.py``, loaded once
+    (``scripts/`` goes on ``sys.path`` for the script's own imports)."""
+    scripts = Path(__file__).resolve().parents[1] / "scripts"
+    loaded = {}
+
+    def load(name: str):
+        if name not in loaded:
+            if str(scripts) not in sys.path:
+                sys.path.insert(0, str(scripts))
+            spec = importlib.util.spec_from_file_location(name, scripts / f"{name}.py")
+            mod = importlib.util.module_from_spec(spec)
+            spec.loader.exec_module(mod)
+            loaded[name] = mod
+        return loaded[name]
+
+    return load

@@ -6,7 +6,6 @@ two writers lose or duplicate nothing."""
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import random
 import warnings
@@ -232,16 +231,9 @@ def test_a_batch_is_all_or_nothing_after_a_cut_at_any_line(tmp_path):
 
 
 # ------------------------------------------------------------ kills and two writers
-def _crash_module():
-    spec = importlib.util.spec_from_file_location("crash_test", ROOT / "scripts" / "crash_test.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
-def test_sigkilled_ingests_and_two_writers_lose_and_duplicate_nothing(tmp_path):
-    crash = _crash_module()
+def test_sigkilled_ingests_and_two_writers_lose_and_duplicate_nothing(tmp_path, load_script):
+    crash = load_script("crash_test")
     threads = torch.get_num_threads()
     torch.set_num_threads(1)  # a forked child cannot use the parent's OpenMP pool
     try:

@@ -1,23 +1,13 @@
 """scripts/eval_ensemble.py's breakdown by test sol and its derived members
 (the seed and recipe means), on hand-made cached folds."""
 
-import importlib.util
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
 @pytest.fixture(scope="module")
-def ens():
-    sys.path.insert(0, str(ROOT / "scripts"))
-    spec = importlib.util.spec_from_file_location("eval_ensemble", ROOT / "scripts" / "eval_ensemble.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def ens(load_script):
+    return load_script("eval_ensemble")
 
 
 def _onehot(pred, n=3):

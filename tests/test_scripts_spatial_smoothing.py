@@ -1,23 +1,14 @@
 """The smoothing rules of scripts/eval_spatial_smoothing.py on hand-computed cases."""
 
-import importlib.util
-import sys
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
-
-
 @pytest.fixture(scope="module")
-def ss():
-    sys.path.insert(0, str(ROOT / "scripts"))
-    spec = importlib.util.spec_from_file_location("eval_spatial_smoothing", ROOT / "scripts" / "eval_spatial_smoothing.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+def ss(load_script):
+    return load_script("eval_spatial_smoothing")
 
 
 P = np.array([[0.9, 0.1, 0.0], [0.2, 0.5, 0.3], [0.0, 0.0, 1.0]])
