@@ -22,9 +22,10 @@ Per library size:
 - the process's peak RSS after each size;
 - the search's own distance product alone (a block of 256 queries, the
   block of a search this large, times a 5,120-row tile, ``D + 1`` deep, one
-  product per core at once, as the search runs them): the rate this shape of matrix product reaches on the
-  machine, and so the most any exact float32 search of this form could be
-  against FAISS (that rate over FAISS's achieved GFLOP/s).
+  product per core at once, as the search runs them): the rate this shape
+  of matrix product reaches on the machine, and so the most any exact
+  float32 search of this form could be against FAISS (that rate over
+  FAISS's achieved GFLOP/s).
 
 Rates are queries per second of wall time (best of the interleaved
 repeats) and per CPU-second (process time over all threads, which other load
@@ -137,19 +138,24 @@ def bench_search(n_lib: int, n_queries: int, repeats: int, ceil: dict, seed: int
     return res
 
 
+def tile_shape(dim: int) -> tuple[int, int, int]:
+    """``(rows, depth, width)`` of the search's distance product in a large
+    search: a block of queries, ``dim + 1`` deep, one library tile."""
+    from asas_torch.classify import knn_tiles
+
+    return knn_tiles._LARGE_BLOCK_ROWS, dim + 1, knn_tiles._TILE_ROWS
+
+
 def tile_product_flops(dim: int, seconds: float = 1.0) -> float:
-    """FLOP/s of the search's distance product alone: ``256 x (dim + 1)``
-    times ``(dim + 1) x 5,120`` ``torch.mm`` into a preallocated tile (the
-    blocks of a large search), one per core
-    at once on threads of their own (torch on one thread each), as
+    """FLOP/s of the search's distance product alone, the :func:`tile_shape`
+    ``torch.mm`` into a preallocated tile, one per core at once on threads
+    of their own (torch on one thread each), as
     :func:`asas_torch.classify.knn_tiles.tiled_search` runs them."""
     from concurrent.futures import ThreadPoolExecutor
 
     import torch
 
-    from asas_torch.classify import knn_tiles
-
-    rows, width, depth = knn_tiles._LARGE_BLOCK_ROWS, knn_tiles._TILE_ROWS, dim + 1
+    rows, depth, width = tile_shape(dim)
     workers = max(1, torch.get_num_threads())
     before = torch.get_num_threads()
     torch.set_num_threads(1)
@@ -232,7 +238,8 @@ def markdown(results: dict) -> str:
                          + ("-" if name == "ours" else f"{rc:.2f}x") + " |")
     lines += ["", f"Target: ours >= {TARGET_VS_FAISS}x FAISS IndexFlatL2 with the same predictions.", ""]
     if "tile_product_gflops" in results:
-        lines += [f"The search's distance product alone (256 x {results['dim'] + 1} x 5,120 `torch.mm`, one per core "
+        rows, depth, width = tile_shape(results["dim"])
+        lines += [f"The search's distance product alone ({rows} x {depth} x {width:,} `torch.mm`, one per core "
                   f"at once): **{results['tile_product_gflops']:.1f} GFLOP/s** in this run. An exact float32 search "
                   "of this form cannot beat that rate, so it bounds the ratio to FAISS:", "",
                   "| library | ours, % of the product alone | the most an exact search at that rate is against FAISS |",
@@ -258,7 +265,8 @@ def markdown(results: dict) -> str:
         lines.append(f"| {f['n_library']:,} | {f['capacity_per_class']:,} | {f['adds']} | {f['cells_per_s']:,.0f} | "
                      f"{f['cells_per_cpu_s']:,.0f} | {f['same_as_reference_fifo']} |")
     lines += ["", "FLOP per query: the distance product (2 N D) and the merge's comparisons (3 N); bytes: the query "
-              "and the library once per 256-query block. Regenerate with the command in `scripts/bench_knn.py`'s "
+              f"and the library once per {tile_shape(results['dim'])[0]}-query block. Regenerate with the command in "
+              "`scripts/bench_knn.py`'s "
               "docstring."]
     return "\n".join(lines) + "\n"
 
@@ -298,7 +306,7 @@ def main(argv=None) -> int:
                      "fifo": []}
     tile = tile_product_flops(args.dim, 0.3 if args.quick else 1.0)
     results["tile_product_gflops"] = tile / 1e9
-    print(f"the search's distance product alone (256 x {args.dim + 1} x 5,120, one per core): "
+    print(f"the search's distance product alone ({' x '.join(f'{v:,}' for v in tile_shape(args.dim))}, one per core): "
           f"{tile / 1e9:.1f} GFLOP/s")
     for n_lib in sizes:
         n_q = max(1000, base_q * 10_000 // max(n_lib, 10_000))

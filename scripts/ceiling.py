@@ -107,13 +107,15 @@ def descriptor_cost(module, cell_size: int = 50) -> dict:
     return {"flops": float(implemented_ops(module, cell_size)), "bytes": float(moved), "note": note}
 
 
-def knn_cost(n_library: int, dim: int = 32, block: int = 256) -> dict:
+def knn_cost(n_library: int, dim: int = 32, block: int | None = None) -> dict:
     """``{"flops", "bytes", "note"}`` per query of the exact k-NN search as
-    run: per block of ``block`` queries (256: the block of a search of many
-    queries, as the benchmarks run it), each library tile's distance product
+    run: per block of ``block`` queries (default: the block of a search of
+    many queries, ``knn_tiles._LARGE_BLOCK_ROWS``, as the benchmarks run it), each library tile's distance product
     and the running top-k merge read the tile while its distances stay in
     cache (:mod:`asas_torch.classify.knn_tiles`), so memory traffic is the
     query and the library once per block."""
+    if block is None:
+        from asas_torch.classify.knn_tiles import _LARGE_BLOCK_ROWS as block
     flops = 2.0 * dim * n_library + 3.0 * n_library  # distance GEMM + norms and the merge's comparisons
     moved = dim * F4 + n_library * dim * F4 / block
     return {"flops": flops, "bytes": moved,

@@ -167,6 +167,11 @@ def _descriptors(name: str, train: LabelledCells, test: LabelledCells):
     return desc, describe_cells(desc, train.cells), describe_cells(desc, test.cells)
 
 
+def member_file(member: str, tta: bool = False, seed: int = 0) -> str:
+    """The cached file stem of a member: ``<member>[_tta][_seed<s>]``."""
+    return member + ("_tta" if tta else "") + ("" if seed == 0 else f"_seed{seed}")
+
+
 def _save(path: Path, pred, proba, **extra) -> None:
     np.savez(path, pred=np.asarray(pred), proba=np.asarray(proba, dtype=np.float32), **extra)
 
@@ -195,8 +200,7 @@ def run_fold(train: LabelledCells, test: LabelledCells, out: Path, epochs: int |
     trainings = [(m, v, s) for m, v in CNN_MEMBERS.items() for s in CNN_SEEDS]
     trainings += [(m, v, 0) for m, v in RECIPE_MEMBERS.items()]
     for member, variant, seed in trainings:
-        tag = "" if seed == 0 else f"_seed{seed}"
-        if (out / f"{member}_tta{tag}.npz").exists():
+        if (out / f"{member_file(member, True, seed)}.npz").exists():
             continue
         computed = True
         params = dict(cnn_variants.VARIANTS[variant], **({"epochs": epochs} if epochs else {}))
@@ -205,18 +209,16 @@ def run_fold(train: LabelledCells, test: LabelledCells, out: Path, epochs: int |
         for tta in (False, True):
             clf.tta = tta
             proba = clf.predict_proba(test.cells).detach()
-            _save(out / f"{member}{'_tta' if tta else ''}{tag}.npz", proba.argmax(1), proba, info=json.dumps(info))
+            _save(out / f"{member_file(member, tta, seed)}.npz", proba.argmax(1), proba, info=json.dumps(info))
         print(f"  {member} seed {seed}: fit {fit_s:.0f} s, best epoch {clf.best_epoch_} of {clf.epochs_run_}",
               flush=True)
     # The seed ensembles and the recipe ensemble: members of their own.
-    ensembles = {f"{m}_seeds": [m + ("" if s == 0 else f"_seed{s}") for s in CNN_SEEDS] for m in CNN_MEMBERS}
-    ensembles["cnn_recipes"] = ["cnn", *RECIPE_MEMBERS]
+    ensembles = {f"{m}_seeds": [(m, s) for s in CNN_SEEDS] for m in CNN_MEMBERS}
+    ensembles["cnn_recipes"] = [("cnn", 0)] + [(m, 0) for m in RECIPE_MEMBERS]
     for name, parts in ensembles.items():
-        for tta in ("", "_tta"):
-            # a member file is <member>[_tta][_seed<s>]
-            files = [p.replace("_seed", f"{tta}_seed") if "_seed" in p else p + tta for p in parts]
-            mean = np.mean([np.load(out / f"{f}.npz")["proba"] for f in files], axis=0)
-            _save(out / f"{name}{tta}.npz", mean.argmax(1), mean)
+        for tta in (False, True):
+            mean = np.mean([np.load(out / f"{member_file(m, tta, s)}.npz")["proba"] for m, s in parts], axis=0)
+            _save(out / f"{member_file(name, tta)}.npz", mean.argmax(1), mean)
     return computed
 
 
@@ -323,12 +325,9 @@ def by_sol(fold_dirs, test_sols) -> list[dict] | None:
     if len(sols) != len(y):
         return None
 
-    def argmax(m):
-        return np.concatenate([np.load(d / f"{m}.npz")["proba"] for d in fold_dirs]).argmax(1)
-
-    pred = np.mean([np.concatenate([np.load(d / f"{m}.npz")["proba"] for d in fold_dirs]) for m in BY_SOL],
-                   axis=0).argmax(1)
-    all_wrong = np.logical_and.reduce([argmax(m) != y for m in BY_SOL_ALL_WRONG])
+    proba = {m: np.concatenate([np.load(d / f"{m}.npz")["proba"] for d in fold_dirs]) for m in members}
+    pred = np.mean([proba[m] for m in BY_SOL], axis=0).argmax(1)
+    all_wrong = np.logical_and.reduce([proba[m].argmax(1) != y for m in BY_SOL_ALL_WRONG])
     rows = []
     for sol in np.unique(sols):
         here = sols == sol
