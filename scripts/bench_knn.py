@@ -21,11 +21,13 @@ Per library size:
   reference FIFO afterwards;
 - the process's peak RSS after each size;
 - the search's own distance product alone (a block of 256 queries, the
-  block of a search this large, times a 5,120-row tile, ``D + 1`` deep, one
-  product per core at once, as the search runs them): the rate this shape
-  of matrix product reaches on the machine, and so the most any exact
-  float32 search of this form could be against FAISS (that rate over
-  FAISS's achieved GFLOP/s).
+  block of a search this large, times a 5,120-row tile, one product per
+  core at once, as the search runs them): ``torch.mm`` ``D + 1`` deep on the
+  float32 path, ``torch._int_mm`` ``D`` deep on the int8 path (which large
+  libraries take on CPUs with int8 dot products; the page says which path
+  each size took): the rate this shape of product reaches on the machine,
+  and so the most an exact search of that form could be against FAISS
+  (that rate, in queries per second, over FAISS's).
 
 Rates are queries per second of wall time (best of the interleaved
 repeats) and per CPU-second (process time over all threads, which other load
@@ -111,12 +113,14 @@ def bench_search(n_lib: int, n_queries: int, repeats: int, ceil: dict, seed: int
         for name, fn in peers.items():
             w, c, preds[name] = _timed(fn)
             wall[name], cpu[name] = min(wall[name], w), min(cpu[name], c)
-    cost = knn_cost(n_lib, dim)
+    cost = knn_cost(n_lib, dim)  # ours, on the path this machine takes
+    peer_cost = knn_cost(n_lib, dim, int8=False)  # the peers compute in float32
     res: dict = {"n_library": n_lib, "n_queries": n_queries, "k": K, "dim": dim, "repeats": repeats,
-                 "flop_per_query": cost["flops"], "bytes_per_query": cost["bytes"], "peers": {}}
+                 "path": cost["path"], "flop_per_query": cost["flops"], "bytes_per_query": cost["bytes"], "peers": {}}
     for name in peers:
         qps = n_queries / wall[name]
-        roof = roof_fraction(cost["flops"], cost["bytes"], qps, ceil["peak"], ceil["bandwidth"])
+        c = cost if name == "ours" else peer_cost
+        roof = roof_fraction(c["flops"], c["bytes"], qps, ceil[c["peak_key"]], ceil["bandwidth"])
         res["peers"][name] = {"queries_per_s": qps, "queries_per_cpu_s": n_queries / cpu[name],
                               "gflop_per_s": roof["gflops"], "fraction_of_roof": roof["fraction"],
                               "roof_bound": roof["bound"]}
@@ -138,29 +142,38 @@ def bench_search(n_lib: int, n_queries: int, repeats: int, ceil: dict, seed: int
     return res
 
 
-def tile_shape(dim: int) -> tuple[int, int, int]:
+def tile_shape(dim: int, int8: bool = False) -> tuple[int, int, int]:
     """``(rows, depth, width)`` of the search's distance product in a large
-    search: a block of queries, ``dim + 1`` deep, one library tile."""
+    search: a block of queries, ``dim + 1`` deep (``dim`` on the int8
+    path), one library tile."""
     from asas_torch.classify import knn_tiles
 
-    return knn_tiles._LARGE_BLOCK_ROWS, dim + 1, knn_tiles._TILE_ROWS
+    return knn_tiles._LARGE_BLOCK_ROWS, dim if int8 else dim + 1, knn_tiles._TILE_ROWS
 
 
-def tile_product_flops(dim: int, seconds: float = 1.0) -> float:
-    """FLOP/s of the search's distance product alone, the :func:`tile_shape`
-    ``torch.mm`` into a preallocated tile, one per core at once on threads
-    of their own (torch on one thread each), as
-    :func:`asas_torch.classify.knn_tiles.tiled_search` runs them."""
+def tile_product_rate(dim: int, seconds: float = 1.0, int8: bool = False) -> float:
+    """Operations/s (FLOP/s for float32) of the search's distance product
+    alone, the :func:`tile_shape` ``torch.mm`` (``torch._int_mm``) into a
+    preallocated tile, one per core at once on threads of their own (torch
+    on one thread each), as :func:`asas_torch.classify.knn_tiles.tiled_search`
+    runs them."""
     from concurrent.futures import ThreadPoolExecutor
 
     import torch
 
-    rows, depth, width = tile_shape(dim)
+    rows, depth, width = tile_shape(dim, int8)
     workers = max(1, torch.get_num_threads())
     before = torch.get_num_threads()
     torch.set_num_threads(1)
     try:
         def run(reps: int) -> None:
+            if int8:
+                a = torch.randint(-127, 128, (rows, depth), dtype=torch.int8)
+                b = torch.randint(-127, 128, (depth, width), dtype=torch.int8)
+                out = torch.empty(rows, width, dtype=torch.int32)
+                for _ in range(reps):
+                    torch._int_mm(a, b, out=out)
+                return
             a, b, out = torch.randn(rows, depth), torch.randn(depth, width), torch.empty(rows, width)
             for _ in range(reps):
                 torch.mm(a, b, out=out)
@@ -221,7 +234,10 @@ def markdown(results: dict) -> str:
              f"torch {m['torch']}, {m['torch_threads']} threads of {m['cores']} cores, FAISS "
              f"{m.get('faiss') or 'absent'} ({m.get('faiss_threads', '-')} threads), load average (1 min) "
              f"{m['load_1min']:.2f}; k = {K}, {results['dim']}-d, {N_CLASSES} classes; the roof in this run: GEMM "
-             f"{results['ceiling']['peak'] / 1e9:.0f} GFLOP/s, bandwidth {results['ceiling']['bandwidth'] / 1e9:.1f} GB/s "
+             f"{results['ceiling']['peak'] / 1e9:.0f} GFLOP/s"
+             + (f", int8 GEMM {results['ceiling']['int8_peak'] / 1e9:.0f} G operations/s"
+                if results['ceiling'].get('int8_peak') else "")
+             + f", bandwidth {results['ceiling']['bandwidth'] / 1e9:.1f} GB/s "
              "(cost model: scripts/ceiling.py)", "",
              "| library | queries | way | queries/s | queries/CPU-s | GFLOP/s | fraction of roof | "
              "ours / way (wall) | ours / way (CPU) |",
@@ -239,15 +255,19 @@ def markdown(results: dict) -> str:
     lines += ["", f"Target: ours >= {TARGET_VS_FAISS}x FAISS IndexFlatL2 with the same predictions.", ""]
     if "tile_product_gflops" in results:
         rows, depth, width = tile_shape(results["dim"])
-        lines += [f"The search's distance product alone ({rows} x {depth} x {width:,} `torch.mm`, one per core "
-                  f"at once): **{results['tile_product_gflops']:.1f} GFLOP/s** in this run. An exact float32 search "
-                  "of this form cannot beat that rate, so it bounds the ratio to FAISS:", "",
-                  "| library | ours, % of the product alone | the most an exact search at that rate is against FAISS |",
-                  "|---:|---:|---:|"]
+        text = (f"The search's distance product alone, one per core at once, in this run: float32 ({rows} x {depth} "
+                f"x {width:,} `torch.mm`) **{results['tile_product_gflops']:.1f} GFLOP/s**")
+        if results.get("tile_product_int8_gops"):
+            text += (f", int8 ({rows} x {depth - 1} x {width:,} `torch._int_mm`) "
+                     f"**{results['tile_product_int8_gops']:.1f} G operations/s**")
+        lines += [text + ". An exact search of either form cannot beat its product's rate, so the rate of the "
+                  "path a size takes bounds the ratio to FAISS:", "",
+                  "| library | path | ours, % of the product alone | the most an exact search at that rate is "
+                  "against FAISS |", "|---:|---|---:|---:|"]
         for r in results["search"]:
             if "max_exact_vs_faiss" in r:
-                lines.append(f"| {r['n_library']:,} | {100 * r['ours_of_tile_product']:.0f} % | "
-                             f"{r['max_exact_vs_faiss']:.2f}x |")
+                lines.append(f"| {r['n_library']:,} | {r.get('path', 'float32')} | "
+                             f"{100 * r['ours_of_tile_product']:.0f} % | {r['max_exact_vs_faiss']:.2f}x |")
         lines += [""]
     lines += [
               "| library | same predictions as FAISS | same neighbour sets as FAISS | same predictions as "
@@ -264,8 +284,10 @@ def markdown(results: dict) -> str:
     for f in results["fifo"]:
         lines.append(f"| {f['n_library']:,} | {f['capacity_per_class']:,} | {f['adds']} | {f['cells_per_s']:,.0f} | "
                      f"{f['cells_per_cpu_s']:,.0f} | {f['same_as_reference_fifo']} |")
-    lines += ["", "FLOP per query: the distance product (2 N D) and the merge's comparisons (3 N); bytes: the query "
-              f"and the library once per {tile_shape(results['dim'])[0]}-query block. Regenerate with the command in "
+    lines += ["", "FLOP per query: the distance product (2 N D) and the merge's comparisons (3 N); on the int8 path the "
+              "product in int8 operations (its roof the int8 GEMM's) and 10 N for the lower bounds and the merge; "
+              "bytes: the query and the library (int8 rows and four float32 terms on the int8 path) once per "
+              f"{tile_shape(results['dim'])[0]}-query block. Regenerate with the command in "
               "`scripts/bench_knn.py`'s "
               "docstring."]
     return "\n".join(lines) + "\n"
@@ -304,10 +326,17 @@ def main(argv=None) -> int:
         ap.error(f"--dim: expected a positive descriptor length, got {args.dim}")
     results: dict = {"quick": args.quick, "machine": machine, "ceiling": ceil, "dim": args.dim, "search": [],
                      "fifo": []}
-    tile = tile_product_flops(args.dim, 0.3 if args.quick else 1.0)
-    results["tile_product_gflops"] = tile / 1e9
+    from asas_torch.classify import knn_tiles
+
+    tile = {False: tile_product_rate(args.dim, 0.3 if args.quick else 1.0)}
+    results["tile_product_gflops"] = tile[False] / 1e9
     print(f"the search's distance product alone ({' x '.join(f'{v:,}' for v in tile_shape(args.dim))}, one per core): "
-          f"{tile / 1e9:.1f} GFLOP/s")
+          f"{tile[False] / 1e9:.1f} GFLOP/s")
+    if any(knn_tiles.takes_int8(n, args.dim, K) for n in sizes):
+        tile[True] = tile_product_rate(args.dim, 0.3 if args.quick else 1.0, int8=True)
+        results["tile_product_int8_gops"] = tile[True] / 1e9
+        print(f"the int8 product alone ({' x '.join(f'{v:,}' for v in tile_shape(args.dim, True))}, one per core): "
+              f"{tile[True] / 1e9:.1f} G operations/s")
     for n_lib in sizes:
         n_q = max(1000, base_q * 10_000 // max(n_lib, 10_000))
         r = bench_search(n_lib, n_q, args.repeats, ceil, dim=args.dim)
@@ -321,10 +350,12 @@ def main(argv=None) -> int:
             print(f"  {name:<8}{p['queries_per_s']:>10,.0f} q/s {p['queries_per_cpu_s']:>10,.0f} q/CPU-s "
                   f"{100 * p['fraction_of_roof']:5.1f} % of the roof{extra}")
         if "faiss" in r["peers"]:
-            r["ours_of_tile_product"] = r["peers"]["ours"]["gflop_per_s"] * 1e9 / tile
-            r["max_exact_vs_faiss"] = tile / (r["peers"]["faiss"]["gflop_per_s"] * 1e9)
-            print(f"  ours at {100 * r['ours_of_tile_product']:.0f} % of the product alone; an exact search at the "
-                  f"product's rate would be {r['max_exact_vs_faiss']:.2f}x FAISS")
+            int8 = r["path"] == "int8"
+            product_qps = tile[int8] / (2.0 * tile_shape(args.dim, int8)[1] * n_lib)  # queries/s of the product alone
+            r["ours_of_tile_product"] = r["peers"]["ours"]["queries_per_s"] / product_qps
+            r["max_exact_vs_faiss"] = product_qps / r["peers"]["faiss"]["queries_per_s"]
+            print(f"  {r['path']} path, at {100 * r['ours_of_tile_product']:.0f} % of its product alone; an exact "
+                  f"search at the product's rate would be {r['max_exact_vs_faiss']:.2f}x FAISS")
         if "agree_faiss" in r:
             print(f"  same predictions as FAISS {100 * r['agree_faiss']:.3f} %, same neighbour sets "
                   f"{100 * r['same_neighbour_sets_faiss']:.3f} % (target ours/faiss >= {TARGET_VS_FAISS}x)")

@@ -3,7 +3,8 @@
 ``bench_knn.py``), so that every page reports the same fraction of the roof.
 
 - :func:`measure_ceilings`: dense float32 GEMM FLOP/s (``torch.mm``, all
-  torch threads) and memory bandwidth (numpy copy and triad over arrays far
+  torch threads), int8 GEMM operations/s (``torch._int_mm``: the roof of the
+  k-NN's int8 path) and memory bandwidth (numpy copy and triad over arrays far
   larger than the caches, STREAM style), measured in the calling run;
 - :func:`descriptor_cost` / :func:`knn_cost`: FLOPs per cell (from
   :func:`asas_torch.descriptors.complexity.implemented_ops`) and bytes per
@@ -20,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["best_rate", "gemm_flops", "memory_bandwidth", "measure_ceilings", "measure_ceilings_apart", "descriptor_cost", "knn_cost",
+__all__ = ["best_rate", "gemm_flops", "int8_gemm_ops", "memory_bandwidth", "measure_ceilings", "measure_ceilings_apart", "descriptor_cost", "knn_cost",
            "roof_fraction"]
 
 F4 = 4  # bytes per float32
@@ -45,6 +46,19 @@ def gemm_flops(n: int = 2048, repeats: int = 5) -> float:
     return best_rate(lambda: torch.mm(a, b), 2.0 * n**3, repeats)
 
 
+def int8_gemm_ops(n: int = 2048, repeats: int = 5) -> float | None:
+    """Multiply-add operations/s (2 per multiply-add, as FLOPs count) of an
+    ``n x n`` int8 ``torch._int_mm`` (int32 sums); None where torch has none."""
+    import torch
+
+    a = torch.randint(-127, 128, (n, n), dtype=torch.int8)
+    try:
+        torch._int_mm(a, a)
+    except (AttributeError, RuntimeError):
+        return None
+    return best_rate(lambda: torch._int_mm(a, a), 2.0 * n**3, repeats)
+
+
 def memory_bandwidth(mb: int = 512, repeats: int = 5) -> dict:
     """Bytes moved per second: copy (read + write) and triad (2 reads + write)."""
     n = mb * 2**20 // 8
@@ -61,10 +75,12 @@ def memory_bandwidth(mb: int = 512, repeats: int = 5) -> dict:
 
 
 def measure_ceilings(quick: bool = False) -> dict:
-    """``{"peak": FLOP/s, "bandwidth": B/s, "copy", "triad", "stream_mb", "gemm_n"}``."""
+    """``{"peak": FLOP/s, "int8_peak": operations/s or None, "bandwidth": B/s,
+    "copy", "triad", "stream_mb", "gemm_n"}``."""
     mb, n = (128, 1024) if quick else (512, 2048)
     bw = memory_bandwidth(mb, 3 if quick else 5)
-    return {"peak": gemm_flops(n, 3 if quick else 5), "bandwidth": bw["best"],
+    return {"peak": gemm_flops(n, 3 if quick else 5), "int8_peak": int8_gemm_ops(n, 3 if quick else 5),
+            "bandwidth": bw["best"],
             "copy": bw["copy"], "triad": bw["triad"], "stream_mb": mb, "gemm_n": n}
 
 
@@ -107,18 +123,33 @@ def descriptor_cost(module, cell_size: int = 50) -> dict:
     return {"flops": float(implemented_ops(module, cell_size)), "bytes": float(moved), "note": note}
 
 
-def knn_cost(n_library: int, dim: int = 32, block: int | None = None) -> dict:
-    """``{"flops", "bytes", "note"}`` per query of the exact k-NN search as
-    run: per block of ``block`` queries (default: the block of a search of
-    many queries, ``knn_tiles._LARGE_BLOCK_ROWS``, as the benchmarks run it), each library tile's distance product
-    and the running top-k merge read the tile while its distances stay in
-    cache (:mod:`asas_torch.classify.knn_tiles`), so memory traffic is the
-    query and the library once per block."""
+def knn_cost(n_library: int, dim: int = 32, block: int | None = None, int8: bool | None = None) -> dict:
+    """``{"flops", "bytes", "note", "path", "peak_key"}`` per query of the
+    exact k-NN search (k = 25) as run: per block of ``block`` queries
+    (default: the block of a search of many queries,
+    ``knn_tiles._LARGE_BLOCK_ROWS``, as the benchmarks run it), each library
+    tile's distance product and the running merge read the tile while its
+    distances stay in cache (:mod:`asas_torch.classify.knn_tiles`), so memory
+    traffic is the query and the library once per block.
+
+    ``int8`` (default: the path this machine takes for that library): the
+    product in int8 operations, whose roof is ``ceilings[peak_key]`` =
+    ``"int8_peak"``; the library read as int8 rows and four float32 terms per
+    row; the lower bounds and the merge as 10 operations per row. Else the
+    float32 product and ``"peak"``."""
+    from asas_torch.classify import knn_tiles
+
     if block is None:
-        from asas_torch.classify.knn_tiles import _LARGE_BLOCK_ROWS as block
+        block = knn_tiles._LARGE_BLOCK_ROWS
+    if int8 is None:
+        int8 = knn_tiles.takes_int8(n_library, dim, 25)
+    if int8:
+        return {"flops": 2.0 * dim * n_library + 10.0 * n_library, "path": "int8", "peak_key": "int8_peak",
+                "bytes": dim * F4 + n_library * (dim + 4 * F4) / block,
+                "note": f"query, the int8 library and its four terms per row once per {block}-query block"}
     flops = 2.0 * dim * n_library + 3.0 * n_library  # distance GEMM + norms and the merge's comparisons
     moved = dim * F4 + n_library * dim * F4 / block
-    return {"flops": flops, "bytes": moved,
+    return {"flops": flops, "bytes": moved, "path": "float32", "peak_key": "peak",
             "note": f"query, the library once per {block}-query block (the distance tile stays in cache)"}
 
 

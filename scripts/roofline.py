@@ -122,9 +122,10 @@ def stage_costs(rates: dict) -> list[dict]:
                      "cells_per_s": rates[name]["cells_per_s"], "bytes_note": cost["note"]})
     for n_lib in (10_000, 100_000):
         cost = knn_cost(n_lib)
-        rows.append({"stage": f"knn_{n_lib}", "what": f"k-NN, k = 25, 32-d, {n_lib:,}-cell library (exact)",
+        rows.append({"stage": f"knn_{n_lib}", "what": f"k-NN, k = 25, 32-d, {n_lib:,}-cell library (exact, "
+                                                     f"{cost['path']} product)",
                      "flops": cost["flops"], "bytes": cost["bytes"], "cells_per_s": rates[f"knn_{n_lib}"]["cells_per_s"],
-                     "bytes_note": cost["note"]})
+                     "bytes_note": cost["note"], "peak_key": cost["peak_key"]})
     return rows
 
 
@@ -145,7 +146,12 @@ def end_to_end(classify_json: Path, rows: list[dict]) -> dict | None:
     return out
 
 
-def plot(rows: list[dict], peak: float, bw: float, path: Path) -> Path:
+def _peak(r: dict, peak: float, int8_peak: float | None) -> float:
+    """The roof of a row: the int8 GEMM's for the k-NN's int8 path."""
+    return int8_peak if r.get("peak_key") == "int8_peak" and int8_peak else peak
+
+
+def plot(rows: list[dict], peak: float, bw: float, path: Path, int8_peak: float | None = None) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -154,15 +160,18 @@ def plot(rows: list[dict], peak: float, bw: float, path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(7.5, 4.8))
     ai = np.logspace(-2, 3, 200)
     ax.loglog(ai, np.minimum(peak, bw * ai) / 1e9, "k-", lw=2, label=f"roof: {peak / 1e9:.0f} GFLOP/s, {bw / 1e9:.1f} GB/s")
+    if int8_peak and any(r.get("peak_key") == "int8_peak" for r in rows):
+        ax.loglog(ai, np.minimum(int8_peak, bw * ai) / 1e9, "k--", lw=1.5,
+                  label=f"int8 roof (k-NN's int8 product, squares): {int8_peak / 1e9:.0f} G op/s")
     for r in rows:
         if r["flops"] is None:
             continue
         x = r["flops"] / r["bytes"]
         y = r["flops"] * r["cells_per_s"] / 1e9
-        ax.plot(x, y, "o", ms=7)
+        ax.plot(x, y, "s" if r.get("peak_key") == "int8_peak" else "o", ms=7)
         ax.annotate(r["stage"], (x, y), textcoords="offset points", xytext=(6, 4), fontsize=8)
     ax.set_xlabel("arithmetic intensity (FLOP per byte, as run)")
-    ax.set_ylabel("achieved GFLOP/s")
+    ax.set_ylabel("achieved GFLOP/s (int8: G operations/s)")
     ax.set_title("ASAS stages on this machine (2 cores)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(loc="lower right", fontsize=8)
@@ -173,7 +182,7 @@ def plot(rows: list[dict], peak: float, bw: float, path: Path) -> Path:
     return path
 
 
-def report(rows, peak, bw, e2e, env) -> str:
+def report(rows, peak, bw, e2e, env, int8_peak: float | None = None) -> str:
     lines = [
         "# Performance: the roofline",
         "",
@@ -186,6 +195,9 @@ def report(rows, peak, bw, e2e, env) -> str:
         "## The machine's ceilings",
         "",
         f"- dense float32 GEMM (`torch.mm`, {env['gemm_n']}x{env['gemm_n']}): **{peak / 1e9:.1f} GFLOP/s**",
+        *([f"- int8 GEMM (`torch._int_mm`, {env['gemm_n']}x{env['gemm_n']}, int32 sums): **{int8_peak / 1e9:.1f} "
+           "G operations/s**, the roof of the k-NN's int8 product (a multiply-add counted as 2, as FLOPs are)"]
+          if int8_peak else []),
         f"- memory bandwidth (numpy over {env['stream_mb']} MB arrays): copy {env['copy'] / 1e9:.1f} GB/s, "
         f"triad {env['triad'] / 1e9:.1f} GB/s; **{bw / 1e9:.1f} GB/s** used as the roof",
         f"- machine balance: {peak / bw:.1f} FLOP per byte (a stage below it is bound by memory, above it by "
@@ -201,7 +213,7 @@ def report(rows, peak, bw, e2e, env) -> str:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        f = roof_fraction(r["flops"], r["bytes"], r["cells_per_s"], peak, bw)
+        f = roof_fraction(r["flops"], r["bytes"], r["cells_per_s"], _peak(r, peak, int8_peak), bw)
         if r["flops"] is None:
             lines.append(f"| {r['stage']} | {r['what']} | - | {r['bytes']:,.0f} | - | {r['cells_per_s']:,.0f} | - | "
                          f"{f['gbs']:.2f} | {100 * f['fraction']:.1f} % of bandwidth |")
@@ -256,7 +268,11 @@ def report(rows, peak, bw, e2e, env) -> str:
         "- **k-NN**: per block of 256 queries (64 in a search of under 2,048 on 2 threads) and library tile of at most 5,120 rows, one 32-deep GEMM (skinny, so "
         "below peak), then a compiled merge into each query's running k smallest while the tile's distances are "
         "still in cache: memory traffic is the library once per block, and the merge's comparisons are the rest "
-        "of the time.",
+        "of the time. From 20,000 library rows on CPUs with int8 dot products the product runs in int8 (about "
+        "a quarter of the float32 product's time): its int32 tile becomes lower bounds of the distances, each "
+        "query keeps its 50 smallest, and a certificate on their direct distances keeps the search exact "
+        "(docs/descriptors.md, \"An int8 distance product\"). There the product is no longer most of the time: "
+        "the lower bounds and the merge of 50 candidates are.",
         "- **Reading**: PNG decoding (zlib inflate and un-filtering) and PDS label parsing (pure Python in pdr, "
         "about 8 ms of a 16 ms read) are neither FLOP- nor bandwidth-bound; they bound the archive end to end.",
     ]
@@ -286,14 +302,15 @@ def main(argv=None) -> int:
     env = {"date": time.strftime("%Y-%m-%d"), "cores": usable_cores(), "cpu": cpu_name(),
            "torch": torch.__version__, "threads": torch.get_num_threads(), "stream_mb": stream_mb,
            "copy": mem["copy"], "triad": mem["triad"], "gemm_n": ceil["gemm_n"]}
-    plot(rows, peak, bw, Path(args.plot))
-    Path(args.out).write_text(report(rows, peak, bw, e2e, env))
+    int8_peak = ceil.get("int8_peak")
+    plot(rows, peak, bw, Path(args.plot), int8_peak)
+    Path(args.out).write_text(report(rows, peak, bw, e2e, env, int8_peak))
     for r in rows:
         ach = "" if r["flops"] is None else f"{r['flops'] * r['cells_per_s'] / 1e9:7.2f} GFLOP/s"
         print(f"{r['stage']:<14} {r['cells_per_s']:>12,.0f} cells/s {ach}")
     print(f"peak {peak / 1e9:.1f} GFLOP/s, bandwidth {bw / 1e9:.1f} GB/s; wrote {args.out} and {args.plot}")
     if args.json:
-        Path(args.json).write_text(json.dumps({"peak_flops": peak, "bandwidth": mem, "rows": rows, "end_to_end": e2e},
+        Path(args.json).write_text(json.dumps({"peak_flops": peak, "int8_peak_ops": int8_peak, "bandwidth": mem, "rows": rows, "end_to_end": e2e},
                                               indent=2, default=float))
     return 0
 

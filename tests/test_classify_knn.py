@@ -262,6 +262,171 @@ class TestSmallestKUpdate:
             smallest_k_update(torch.rand(4, 10, dtype=torch.float64), 0, 5, v, i)
 
 
+class TestInt8Path:
+    """The int8 distance product with its certificate (knn_tiles): lower
+    bounds that are bounds, and the float32 path's neighbours."""
+
+    @pytest.fixture
+    def int8_from(self, monkeypatch):
+        """``int8_from(rows)``: the int8 path from that many library rows, on
+        any CPU (without VNNI it is slower, not different)."""
+        import asas_torch.classify.knn_tiles as knn_tiles
+
+        monkeypatch.setattr(knn_tiles, "_int8_available", lambda: True)
+
+        def set_rows(rows: int):
+            monkeypatch.setattr(knn_tiles, "_INT8_MIN_ROWS", rows)
+            return knn_tiles
+
+        return set_rows
+
+    @staticmethod
+    def _float32(q, lib, k, monkeypatch):
+        import asas_torch.classify.knn_tiles as knn_tiles
+
+        with monkeypatch.context() as mp:
+            mp.setattr(knn_tiles, "_INT8_ENABLED", False)
+            return knn_search(q, lib, k)
+
+    def test_lower_bounds_are_bounds_of_every_row(self, int8_from):
+        """A 64-row library is one tile of 64 groups, so keeping K' = 64
+        bounds keeps every row's: each is at most the row's exact
+        ``|l'|^2 - 2 q'.l'`` and equals the docstring's formula in float64."""
+        from asas_torch.kernels import lower_bound_update
+
+        knn_tiles = int8_from(1)
+        g = torch.Generator().manual_seed(21)
+        lib, q = 3 * torch.randn(64, 12, generator=g) + 1, 3 * torch.randn(40, 12, generator=g) + 1
+        prepared = knn_tiles.PreparedLibrary(lib)
+        quant = prepared.quantised(32)
+        assert prepared.n_groups == 64 and quant.tiles.shape == (1, 12, 64)
+        centred = q - quant.mean
+        a, scale, err = knn_tiles._quantise(centred)
+        prod = torch._int_mm(a, quant.tiles[0])
+        lo, rows = torch.full((40, 64), float("inf")), torch.zeros(40, 64, dtype=torch.int64)
+        lower_bound_update(prod, 0, 64, (scale, centred.norm(dim=1), err), tuple(quant.columns[0]), lo, rows)
+        bounds = torch.empty(40, 64, dtype=torch.float64).scatter_(1, rows, lo.double())
+        qc, lc = centred.double(), (lib - quant.mean).double()
+        exact = (lc * lc).sum(1) - 2 * qc @ lc.T
+        slack = quant.rho * (qc.norm(dim=1, keepdim=True) + lc.norm(dim=1)) ** 2
+        assert (bounds <= exact + slack).all()
+        b, s = knn_tiles._quantise(lc.float())[:2]
+        res_l = (lc - b.double() * s.double()[:, None]).norm(dim=1)
+        res_q = (qc - a.double() * scale.double()[:, None]).norm(dim=1, keepdim=True)
+        formula = ((lc * lc).sum(1) - 2 * (scale.double()[:, None] * s.double() * (a.double() @ b.double().T)
+                                             + qc.norm(dim=1, keepdim=True) * res_l
+                                             + res_q * (b.double() * s.double()[:, None]).norm(dim=1)))
+        torch.testing.assert_close(bounds, formula, rtol=1e-5, atol=1e-4)
+        # Close enough to prune: within 5 % of the typical squared distance.
+        assert ((exact - bounds).max() / (exact + (qc * qc).sum(1, keepdim=True)).mean()) < 0.05
+
+    @pytest.mark.parametrize("threads", [1, 2])
+    def test_equals_the_float32_path(self, int8_from, monkeypatch, threads):
+        """Gaussian queries, library rows as queries, exact duplicate rows
+        (ties: the lower row), several tiles; the int8 kernel really ran
+        and few queries fell back."""
+        import asas_torch.kernels as kernels
+
+        int8_from(5_000)
+        g = torch.Generator().manual_seed(22)
+        lib = torch.randn(12_000, 16, generator=g)
+        lib[6_000:6_300] = lib[:300]
+        q = torch.cat([torch.randn(1_500, 16, generator=g), lib[:40]])
+        ref = self._float32(q, lib, 25, monkeypatch)
+        calls, update = [], kernels.lower_bound_update
+        monkeypatch.setattr(kernels, "lower_bound_update", lambda *a: (calls.append(1), update(*a)))
+        fallbacks, fp32 = [], kernels.smallest_k_update
+        monkeypatch.setattr(kernels, "smallest_k_update", lambda t, *a: (fallbacks.append(t.shape[0]), fp32(t, *a)))
+        before = torch.get_num_threads()
+        try:
+            torch.set_num_threads(threads)
+            got = knn_search(q, lib, 25)
+        finally:
+            torch.set_num_threads(before)
+        assert calls and torch.equal(got[1], ref[1])
+        torch.testing.assert_close(got[0], ref[0], rtol=1e-5, atol=1e-5)
+        assert sum(fallbacks) / 3 < 0.05 * len(q)  # three tiles per fallen-back query
+
+    def test_every_query_falling_back_gives_the_same_result(self, int8_from, monkeypatch):
+        """K' = k leaves the certificate no margin: every query takes the
+        float32 path again, and the result is unchanged."""
+        knn_tiles = int8_from(1_000)
+        g = torch.Generator().manual_seed(23)
+        lib, q = torch.randn(3_000, 8, generator=g), torch.randn(300, 8, generator=g)
+        ref = self._float32(q, lib, 10, monkeypatch)
+        failed = []
+        original = knn_tiles._float32_block
+
+        def spy(library, vals, idx):
+            failed.append(vals.shape[0])
+            return original(library, vals, idx)
+
+        monkeypatch.setattr(knn_tiles, "_candidates", lambda k: k)
+        monkeypatch.setattr(knn_tiles, "_float32_block", spy)
+        got = knn_search(q, lib, 10)
+        assert failed == [300] and torch.equal(got[1], ref[1])
+
+    def test_non_negative_descriptors_equal_float64_brute_force(self, int8_from):
+        """HOG-like rows (non-negative, far from the origin: the centring
+        matters), exact distances."""
+        int8_from(1_000)
+        g = torch.Generator().manual_seed(24)
+        lib, q = torch.rand(4_000, 24, generator=g), torch.rand(200, 24, generator=g)
+        d, i = knn_search(q, lib, 10)
+        rd, ri = _brute64(q, lib, 10)
+        assert torch.equal(i, ri)
+        np.testing.assert_allclose(d.numpy(), rd.numpy(), rtol=1e-5)
+
+    def test_taken_only_where_it_applies(self, int8_from, monkeypatch):
+        knn_tiles = int8_from(1_000)
+        lib = torch.randn(2_000, 8)
+        assert knn_tiles.PreparedLibrary(lib).quantised(25) is not None
+        assert knn_tiles.PreparedLibrary(lib.double()).quantised(25) is None  # float64 stays float64
+        assert knn_tiles.PreparedLibrary(lib[:900]).quantised(25) is None  # too small to gain
+        assert knn_tiles.PreparedLibrary(lib).quantised(40) is None  # K' = 80 > 64 groups
+        monkeypatch.setattr(knn_tiles, "_int8_available", lambda: False)
+        assert knn_tiles.PreparedLibrary(lib).quantised(25) is None  # no int8 dot products
+
+    def test_a_classifier_that_searched_still_pickles(self, int8_from):
+        """The int8 form and its lock stay behind; the copy searches alike."""
+        import pickle
+
+        int8_from(1_000)
+        g = torch.Generator().manual_seed(25)
+        clf = KNNClassifier(5).fit(torch.randn(3_000, 8, generator=g), torch.randint(0, 3, (3_000,), generator=g), 3)
+        q = torch.randn(50, 8, generator=g)
+        before = clf.kneighbors(q, return_distance=False)
+        assert clf.prepared_._quantised is not None
+        copy = pickle.loads(pickle.dumps(clf))
+        assert copy.prepared_._quantised is None
+        assert np.array_equal(copy.kneighbors(q, return_distance=False), before)
+
+    def test_nearest_candidates_sorts_direct_distances_ties_to_the_lower_row(self):
+        from asas_torch.kernels import nearest_candidates
+
+        lib = torch.tensor([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0], [1.0, 0.0], [3.0, 3.0]])
+        q = torch.tensor([[0.9, 0.0], [0.0, 0.0]])
+        cand = torch.tensor([[4, 3, 1, 0], [3, 2, 1, 4]])
+        d2, out = torch.empty(2, 3), torch.empty(2, 3, dtype=torch.int64)
+        nearest_candidates(lib, q, cand, d2, out)
+        assert out.tolist() == [[1, 3, 0], [1, 2, 3]]
+        torch.testing.assert_close(d2, torch.tensor([[0.01, 0.01, 0.81], [1.0, 1.0, 1.0]]))
+
+    def test_bad_shapes_are_refused(self):
+        from asas_torch.kernels import lower_bound_update, nearest_candidates
+
+        v, i = torch.zeros(4, 2), torch.zeros(4, 2, dtype=torch.int64)
+        terms, cols = (torch.ones(4),) * 3, (torch.ones(10),) * 4
+        with pytest.raises(ValueError, match="do not fit"):
+            lower_bound_update(torch.zeros(4, 10, dtype=torch.int32), 0, 3, terms, cols, v, i)  # 10 columns, 3 groups
+        with pytest.raises(ValueError, match="do not fit"):
+            lower_bound_update(torch.zeros(4, 10), 0, 5, terms, cols, v, i)  # float products
+        with pytest.raises(ValueError, match="do not fit"):
+            lower_bound_update(torch.zeros(4, 10, dtype=torch.int32), 0, 5, terms, cols[:3], v, i)
+        with pytest.raises(ValueError, match="do not fit"):
+            nearest_candidates(torch.zeros(5, 2), torch.zeros(4, 3), torch.zeros(4, 3, dtype=torch.int64), v, i)
+
+
 class TestVote:
     def test_majority_and_share(self):
         pred, share = vote(torch.tensor([[0, 1, 1, 2, 1]]), 3)

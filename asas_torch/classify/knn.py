@@ -19,7 +19,12 @@ library rows that block was the whole cost). Per query and tile: the minima
 of ``G = 256`` strided column groups, then only the groups whose minimum is
 under the running ``k``-th smallest (on the first tile: a bound with at
 least ``k`` group minima under it) are examined. The selection is exact;
-among equal distances the lower library row comes first.
+among equal distances the lower library row comes first. Float32 libraries
+of 20,000 rows or more, on CPUs with int8 dot products, take an int8
+product instead: lower bounds of the distances select ``2k`` candidates,
+whose direct distances give the ``k`` nearest, and a certificate proves
+that no other row is nearer (a query without one is searched again in
+float32): :mod:`.knn_tiles`.
 
 Elsewhere (CUDA, or inputs tracked by autograd) the same product is followed
 by ``topk`` over the block: the torch definition, any device.
@@ -91,7 +96,7 @@ def knn_search(
         library_sq_norms: optional precomputed ``(N,)`` squared row norms.
         exact: recompute the winners' distances directly and re-sort them
             (True); False keeps the expanded-form distances and order, which
-            is all a vote needs.
+            is all a vote needs (the int8 path's are direct already).
 
     Returns:
         ``(distances, indices)``, both ``(M, k)`` on the library's device,

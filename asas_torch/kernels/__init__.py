@@ -18,7 +18,9 @@ the tests check the kernels against them (docs/descriptors.md).
 - :func:`mr8_texton_histograms`: MR8 maxima, nearest texton and counts (:func:`mr8_mirror_histograms`:
   the same from transforms over the cell's mirror period, each read at four mirrored positions;
   :func:`mr8_parity_histograms`: from the filters' parity parts on the cell).
-- :func:`smallest_k_update`: the exact running top-k of the k-NN, one distance tile at a time.
+- :func:`smallest_k_update`: the exact running top-k of the k-NN, one distance tile at a time;
+  :func:`lower_bound_update`: the same from a tile of int8 products, as lower bounds of the distances;
+  :func:`nearest_candidates`: the k nearest of each query's candidates, by direct distances.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import torch
 
 __all__ = ["fused_cpu", "hog_histograms", "hog_histograms_separable", "banded_rows_apply", "hog_finish",
            "gabor_mean_magnitudes", "gabor_banded_mean_magnitudes", "mr8_texton_histograms", "mr8_mirror_histograms",
-           "mr8_parity_histograms", "smallest_k_update"]
+           "mr8_parity_histograms", "smallest_k_update", "lower_bound_update", "nearest_candidates"]
 
 
 def fused_cpu(t: torch.Tensor) -> bool:
@@ -48,6 +50,8 @@ _HOMES = {
     "mr8_mirror_histograms": "textons",
     "mr8_parity_histograms": "textons",
     "smallest_k_update": "select",
+    "lower_bound_update": "select",
+    "nearest_candidates": "select",
 }
 
 
