@@ -268,14 +268,16 @@ class TestInt8Path:
 
     @pytest.fixture
     def int8_from(self, monkeypatch):
-        """``int8_from(rows)``: the int8 path from that many library rows, on
-        any CPU (without VNNI it is slower, not different)."""
+        """``int8_from(rows)``: the int8 path from that many library rows, in
+        searches of any size (so 256-query blocks), on any CPU (without VNNI
+        it is slower, not different)."""
         import asas_torch.classify.knn_tiles as knn_tiles
 
         monkeypatch.setattr(knn_tiles, "_int8_available", lambda: True)
 
         def set_rows(rows: int):
             monkeypatch.setattr(knn_tiles, "_INT8_MIN_ROWS", rows)
+            monkeypatch.setattr(knn_tiles, "_large", lambda m_rows: True)
             return knn_tiles
 
         return set_rows
@@ -386,6 +388,24 @@ class TestInt8Path:
         assert knn_tiles.PreparedLibrary(lib).quantised(40) is None  # K' = 80 > 64 groups
         monkeypatch.setattr(knn_tiles, "_int8_available", lambda: False)
         assert knn_tiles.PreparedLibrary(lib).quantised(25) is None  # no int8 dot products
+
+    def test_small_searches_keep_the_float32_path(self, monkeypatch):
+        """A search of fewer queries than a large search's (the rover's one
+        image) does not build the int8 form: it would cost more than it saves."""
+        import asas_torch.classify.knn_tiles as knn_tiles
+
+        monkeypatch.setattr(knn_tiles, "_int8_available", lambda: True)
+        monkeypatch.setattr(knn_tiles, "_INT8_MIN_ROWS", 1_000)
+        prepared = knn_tiles.PreparedLibrary(torch.randn(3_000, 8))
+        threads = torch.get_num_threads()
+        try:
+            torch.set_num_threads(2)
+            knn_search(torch.randn(240, 8), prepared, 5)
+            assert prepared._quantised is None
+            knn_search(torch.randn(2_048, 8), prepared, 5)
+            assert prepared._quantised is not None
+        finally:
+            torch.set_num_threads(threads)
 
     def test_a_classifier_that_searched_still_pickles(self, int8_from):
         """The int8 form and its lock stay behind; the copy searches alike."""

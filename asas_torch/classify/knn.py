@@ -19,9 +19,9 @@ library rows that block was the whole cost). Per query and tile: the minima
 of ``G = 256`` strided column groups, then only the groups whose minimum is
 under the running ``k``-th smallest (on the first tile: a bound with at
 least ``k`` group minima under it) are examined. The selection is exact;
-among equal distances the lower library row comes first. Float32 libraries
-of 20,000 rows or more, on CPUs with int8 dot products, take an int8
-product instead: lower bounds of the distances select ``2k`` candidates,
+among equal distances the lower library row comes first. Large searches
+(2,048 queries or more on 2 threads) of float32 libraries of 20,000 rows or
+more, on CPUs with int8 dot products, take an int8 product instead: lower bounds of the distances select ``2k`` candidates,
 whose direct distances give the ``k`` nearest, and a certificate proves
 that no other row is nearer (a query without one is searched again in
 float32): :mod:`.knn_tiles`.

@@ -5,8 +5,9 @@ distance tile merged by the compiled kernel
 (:func:`~asas_torch.kernels.smallest_k_update`) into every query's running
 ``k`` smallest while it is still in cache.
 
-Large float32 searches on CPUs with int8 dot products (AVX-512 VNNI or AVX
-VNNI) take an int8 distance product instead, about a quarter of the float32
+Large float32 searches (at least 20,000 library rows, and a large search's
+count of queries: 2,048 on 2 threads) on CPUs with int8 dot products
+(AVX-512 VNNI or AVX VNNI) take an int8 distance product instead, about a quarter of the float32
 product's cost, and stay exact by a certificate (:class:`QuantisedLibrary`):
 
 1. queries and library are centred on the library mean (distances do not
@@ -224,7 +225,9 @@ def tiled_search(queries: torch.Tensor, library: PreparedLibrary, vals: torch.Te
             query's ``k`` smallest expanded distances ``|l|^2 - 2 q.l``,
             sorted, and their library rows (ties: the lower row first).
     """
-    quantised = library.quantised(vals.shape[1])
+    # The int8 path in large searches only: they amortise building the int8
+    # form (about 9 ms at 100,000 x 32, more than a 60-query float32 search).
+    quantised = library.quantised(vals.shape[1]) if _large(queries.shape[0]) else None
     if quantised is None:
         _search_blocks(queries, _float32_block(library, vals, idx))
         return
@@ -301,13 +304,18 @@ def _int8_block(quantised: QuantisedLibrary, vals: torch.Tensor, idx: torch.Tens
     return start
 
 
+def _large(m_rows: int) -> bool:
+    """Whether a search of ``m_rows`` queries is large: at least
+    ``_LARGE_BLOCKS_PER_THREAD`` blocks of ``_LARGE_BLOCK_ROWS`` per thread."""
+    return m_rows >= _LARGE_BLOCK_ROWS * _LARGE_BLOCKS_PER_THREAD * max(1, torch.get_num_threads())
+
+
 def _search_blocks(queries: torch.Tensor, start) -> None:
     """Blocks of queries searched by ``start(block, dim, dtype)``'s function
     ``search(block_queries, first_row)``, one per thread, whose buffers it
     allocates once; on the threads torch would use (see :func:`tiled_search`)."""
     m_rows, dim = queries.shape
-    large = m_rows >= _LARGE_BLOCK_ROWS * _LARGE_BLOCKS_PER_THREAD * max(1, torch.get_num_threads())
-    block = min(m_rows, _LARGE_BLOCK_ROWS if large else _BLOCK_ROWS)
+    block = min(m_rows, _LARGE_BLOCK_ROWS if _large(m_rows) else _BLOCK_ROWS)
     starts = iter(range(0, m_rows, block))
     lock = threading.Lock()
 
