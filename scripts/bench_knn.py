@@ -113,7 +113,7 @@ def bench_search(n_lib: int, n_queries: int, repeats: int, ceil: dict, seed: int
         for name, fn in peers.items():
             w, c, preds[name] = _timed(fn)
             wall[name], cpu[name] = min(wall[name], w), min(cpu[name], c)
-    cost = knn_cost(n_lib, dim)  # ours, on the path this machine takes
+    cost = knn_cost(n_lib, dim, n_queries=n_queries)  # ours, on the path this machine takes
     peer_cost = knn_cost(n_lib, dim, int8=False)  # the peers compute in float32
     res: dict = {"n_library": n_lib, "n_queries": n_queries, "k": K, "dim": dim, "repeats": repeats,
                  "path": cost["path"], "flop_per_query": cost["flops"], "bytes_per_query": cost["bytes"], "peers": {}}
@@ -332,7 +332,7 @@ def main(argv=None) -> int:
     results["tile_product_gflops"] = tile[False] / 1e9
     print(f"the search's distance product alone ({' x '.join(f'{v:,}' for v in tile_shape(args.dim))}, one per core): "
           f"{tile[False] / 1e9:.1f} GFLOP/s")
-    if any(knn_tiles.takes_int8(n, args.dim, K) for n in sizes):
+    if any(knn_tiles.takes_int8(n, args.dim, K) for n in sizes):  # the rate of the int8 product too
         tile[True] = tile_product_rate(args.dim, 0.3 if args.quick else 1.0, int8=True)
         results["tile_product_int8_gops"] = tile[True] / 1e9
         print(f"the int8 product alone ({' x '.join(f'{v:,}' for v in tile_shape(args.dim, True))}, one per core): "

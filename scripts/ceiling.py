@@ -123,7 +123,8 @@ def descriptor_cost(module, cell_size: int = 50) -> dict:
     return {"flops": float(implemented_ops(module, cell_size)), "bytes": float(moved), "note": note}
 
 
-def knn_cost(n_library: int, dim: int = 32, block: int | None = None, int8: bool | None = None) -> dict:
+def knn_cost(n_library: int, dim: int = 32, block: int | None = None, int8: bool | None = None,
+             n_queries: int | None = None) -> dict:
     """``{"flops", "bytes", "note", "path", "peak_key"}`` per query of the
     exact k-NN search (k = 25) as run: per block of ``block`` queries
     (default: the block of a search of many queries,
@@ -132,7 +133,8 @@ def knn_cost(n_library: int, dim: int = 32, block: int | None = None, int8: bool
     distances stay in cache (:mod:`asas_torch.classify.knn_tiles`), so memory
     traffic is the query and the library once per block.
 
-    ``int8`` (default: the path this machine takes for that library): the
+    ``int8`` (default: the path this machine takes for that library,
+    searched by ``n_queries`` at once if given): the
     product in int8 operations, whose roof is ``ceilings[peak_key]`` =
     ``"int8_peak"``; the library read as int8 rows and four float32 terms per
     row; the lower bounds and the merge as 10 operations per row. Else the
@@ -142,7 +144,7 @@ def knn_cost(n_library: int, dim: int = 32, block: int | None = None, int8: bool
     if block is None:
         block = knn_tiles._LARGE_BLOCK_ROWS
     if int8 is None:
-        int8 = knn_tiles.takes_int8(n_library, dim, 25)
+        int8 = knn_tiles.takes_int8(n_library, dim, 25, n_queries=n_queries)
     if int8:
         return {"flops": 2.0 * dim * n_library + 10.0 * n_library, "path": "int8", "peak_key": "int8_peak",
                 "bytes": dim * F4 + n_library * (dim + 4 * F4) / block,

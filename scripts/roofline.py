@@ -87,7 +87,8 @@ def stage_rates(quick: bool, pds_root: Path) -> dict:
         y = torch.from_numpy(rng.integers(0, 3, n_lib))
         q = torch.from_numpy(rng.standard_normal((20_000 if quick else 50_000, 32), dtype=np.float32))
         knn = KNNClassifier(25).fit(lib, y, 3)
-        out[f"knn_{n_lib}"] = {"cells_per_s": best_rate(lambda: knn.predict(q), len(q), 2), "n_lib": n_lib}
+        out[f"knn_{n_lib}"] = {"cells_per_s": best_rate(lambda: knn.predict(q), len(q), 2), "n_lib": n_lib,
+                               "n_queries": len(q)}
     return out
 
 
@@ -121,7 +122,7 @@ def stage_costs(rates: dict) -> list[dict]:
         rows.append({"stage": name, "what": what, "flops": cost["flops"], "bytes": cost["bytes"],
                      "cells_per_s": rates[name]["cells_per_s"], "bytes_note": cost["note"]})
     for n_lib in (10_000, 100_000):
-        cost = knn_cost(n_lib)
+        cost = knn_cost(n_lib, n_queries=rates[f"knn_{n_lib}"]["n_queries"])
         rows.append({"stage": f"knn_{n_lib}", "what": f"k-NN, k = 25, 32-d, {n_lib:,}-cell library (exact, "
                                                      f"{cost['path']} product)",
                      "flops": cost["flops"], "bytes": cost["bytes"], "cells_per_s": rates[f"knn_{n_lib}"]["cells_per_s"],

@@ -89,11 +89,13 @@ def _tile_layout(n: int) -> tuple[int, int, int]:
     return n_tiles, n_groups, math.ceil(per_tile / n_groups) * n_groups
 
 
-def takes_int8(n_rows: int, dim: int, k: int, dtype: torch.dtype = torch.float32) -> bool:
+def takes_int8(n_rows: int, dim: int, k: int, dtype: torch.dtype = torch.float32, n_queries: int | None = None) -> bool:
     """Whether a CPU search of a ``(n_rows, dim)`` library for ``k``
-    neighbours takes the int8 path on this machine."""
+    neighbours (by ``n_queries`` queries at once, if given) takes the int8
+    path on this machine."""
     return (_INT8_ENABLED and n_rows >= _INT8_MIN_ROWS and dim <= _INT8_MAX_DIM and dtype == torch.float32
-            and _candidates(k) <= _tile_layout(n_rows)[1] and _int8_available())
+            and _candidates(k) <= _tile_layout(n_rows)[1] and (n_queries is None or _large(n_queries))
+            and _int8_available())
 
 
 def _candidates(k: int) -> int:
