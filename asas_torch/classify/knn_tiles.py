@@ -7,8 +7,9 @@ distance tile merged by the compiled kernel
 
 Large float32 searches (at least 20,000 library rows, and a large search's
 count of queries: 2,048 on 2 threads) on CPUs with int8 dot products
-(AVX-512 VNNI or AVX VNNI) take an int8 distance product instead, about a quarter of the float32
-product's cost, and stay exact by a certificate (:class:`QuantisedLibrary`):
+(AVX-512 VNNI or AVX VNNI) take an int8 distance product instead, about a
+quarter of the float32 product's cost, and stay exact by a certificate
+(:class:`QuantisedLibrary`):
 
 1. queries and library are centred on the library mean (distances do not
    change) and each row is stored as int8 times its own scale, ``x = s a +
@@ -23,7 +24,7 @@ product's cost, and stay exact by a certificate (:class:`QuantisedLibrary`):
 4. the certificate: when the ``K'``-th smallest bound, less a float32
    slack, exceeds the ``k``-th candidate distance, no row left out can be
    nearer, and the result is the float32 search's. A query that fails it
-   (about 1 % of standard-normal queries at 100,000 rows) is searched again
+   (1 in 20,000 standard-normal queries at 100,000 rows) is searched again
    by the float32 path.
 
 The result is the same neighbours as the float32 path, up to float32 ties

@@ -5,6 +5,12 @@ The k-NN computes a tile of distances (``B`` queries x ``T`` library rows,
 small enough to stay in the core's cache) with one matrix product and hands
 it here at once, so every distance is read while it is still in cache and
 no ``(B, N)`` block ever goes through memory.
+
+The int8 path of the k-NN (:mod:`asas_torch.classify.knn_tiles`) hands a
+tile of int8 products instead: :func:`lower_bound_update` turns it into
+lower bounds of the distances (in the pass that takes the group minima) and
+merges those the same way; :func:`nearest_candidates` then ranks each
+query's candidates by their direct distances.
 """
 
 from __future__ import annotations
