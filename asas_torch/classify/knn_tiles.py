@@ -75,10 +75,15 @@ _INT8_MAX_DIM = 1024
 @functools.cache
 def _int8_available() -> bool:
     """Whether this CPU has int8 dot products torch's ``_int_mm`` uses
-    (without them the int8 product is no faster than float32)."""
+    (without them the int8 product is no faster than float32). Both are
+    private torch functions: where a release lacks them, or the product
+    fails, the float32 path runs."""
     try:
-        return bool(torch.cpu._is_vnni_supported()) and hasattr(torch, "_int_mm")
-    except AttributeError:
+        if not torch.cpu._is_vnni_supported():
+            return False
+        a = torch.ones(17, 8, dtype=torch.int8)
+        return bool((torch._int_mm(a, a.T.contiguous()) == 8).all())
+    except (AttributeError, RuntimeError):
         return False
 
 
