@@ -89,7 +89,7 @@ def bench_search(n_lib: int, n_queries: int, repeats: int, ceil: dict, seed: int
     y_t = torch.from_numpy(y)
 
     ours = KNNClassifier(K).fit(torch.from_numpy(lib), y_t, N_CLASSES)
-    ours.predict(q_t[:256])  # compile / warm up
+    ours.predict(q_t[:4096])  # compile / warm up (a large search: the int8 path where it applies)
     sk = KNeighborsClassifier(K, algorithm="brute").fit(lib, y)
     peers = {"ours": lambda: ours.predict(q_t).numpy(), "sklearn": lambda: sk.predict(q)}
     try:
@@ -287,7 +287,8 @@ def markdown(results: dict) -> str:
     lines += ["", "FLOP per query: the distance product (2 N D) and the merge's comparisons (3 N); on the int8 path the "
               "product in int8 operations (its roof the int8 GEMM's) and 10 N for the lower bounds and the merge; "
               "bytes: the query and the library (int8 rows and four float32 terms on the int8 path) once per "
-              f"{tile_shape(results['dim'])[0]}-query block. Regenerate with the command in "
+              f"{tile_shape(results['dim'])[0]}-query block, and on the int8 path the candidates' rows. "
+              "Regenerate with the command in "
               "`scripts/bench_knn.py`'s "
               "docstring."]
     return "\n".join(lines) + "\n"

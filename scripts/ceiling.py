@@ -137,8 +137,9 @@ def knn_cost(n_library: int, dim: int = 32, block: int | None = None, int8: bool
     searched by ``n_queries`` at once if given): the
     product in int8 operations, whose roof is ``ceilings[peak_key]`` =
     ``"int8_peak"``; the library read as int8 rows and four float32 terms per
-    row; the lower bounds and the merge as 10 operations per row. Else the
-    float32 product and ``"peak"``."""
+    row, and the ``K'`` candidates' float32 rows gathered per query; the
+    lower bounds and the merge as 10 operations per row. Else the float32
+    product and ``"peak"``."""
     from asas_torch.classify import knn_tiles
 
     if block is None:
@@ -146,9 +147,11 @@ def knn_cost(n_library: int, dim: int = 32, block: int | None = None, int8: bool
     if int8 is None:
         int8 = knn_tiles.takes_int8(n_library, dim, 25, n_queries=n_queries)
     if int8:
+        kp = knn_tiles._candidates(25)
         return {"flops": 2.0 * dim * n_library + 10.0 * n_library, "path": "int8", "peak_key": "int8_peak",
-                "bytes": dim * F4 + n_library * (dim + 4 * F4) / block,
-                "note": f"query, the int8 library and its four terms per row once per {block}-query block"}
+                "bytes": dim * F4 + n_library * (dim + 4 * F4) / block + kp * dim * F4,
+                "note": f"query, the int8 library and its four terms per row once per {block}-query block, "
+                        f"the {kp} candidates' rows"}
     flops = 2.0 * dim * n_library + 3.0 * n_library  # distance GEMM + norms and the merge's comparisons
     moved = dim * F4 + n_library * dim * F4 / block
     return {"flops": flops, "bytes": moved, "path": "float32", "peak_key": "peak",

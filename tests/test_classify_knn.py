@@ -310,15 +310,16 @@ class TestInt8Path:
         bounds = torch.empty(40, 64, dtype=torch.float64).scatter_(1, rows, lo.double())
         qc, lc = centred.double(), (lib - quant.mean).double()
         exact = (lc * lc).sum(1) - 2 * qc @ lc.T
-        slack = quant.rho * (qc.norm(dim=1, keepdim=True) + lc.norm(dim=1)) ** 2
-        assert (bounds <= exact + slack).all()
+        q_sq = (qc * qc).sum(1, keepdim=True)
+        assert (bounds - quant.rho * q_sq <= exact).all()  # the certified bound
         b, s = knn_tiles._quantise(lc.float())[:2]
         res_l = (lc - b.double() * s.double()[:, None]).norm(dim=1)
         res_q = (qc - a.double() * scale.double()[:, None]).norm(dim=1, keepdim=True)
         formula = ((lc * lc).sum(1) - 2 * (scale.double()[:, None] * s.double() * (a.double() @ b.double().T)
-                                             + qc.norm(dim=1, keepdim=True) * res_l
+                                             + q_sq.sqrt() * res_l
                                              + res_q * (b.double() * s.double()[:, None]).norm(dim=1)))
-        torch.testing.assert_close(bounds, formula, rtol=1e-5, atol=1e-4)
+        slack = quant.rho * ((q_sq.sqrt() + lc.norm(dim=1)) ** 2 - q_sq)  # folded into the columns
+        torch.testing.assert_close(bounds, formula - slack, rtol=1e-5, atol=1e-4)
         # Close enough to prune: within 5 % of the typical squared distance.
         assert ((exact - bounds).max() / (exact + (qc * qc).sum(1, keepdim=True)).mean()) < 0.05
 
@@ -379,6 +380,30 @@ class TestInt8Path:
         assert torch.equal(i, ri)
         np.testing.assert_allclose(d.numpy(), rd.numpy(), rtol=1e-5)
 
+    def test_awkward_inputs_equal_float64_brute_force(self, int8_from, monkeypatch):
+        """A query at the library mean but for 1e-44 (its scale would
+        underflow), a library with one row 100x the others (the slack is
+        per row: the other queries still certify), and a library holding a
+        NaN (the float32 path, which never picks that row)."""
+        import asas_torch.kernels as kernels
+
+        knn_tiles = int8_from(1_000)
+        g = torch.Generator().manual_seed(26)
+        lib = torch.randn(3_000, 8, generator=g)
+        lib[7] *= 100
+        lib[:, 2] = torch.tensor([1.0, -1.0]).repeat(1_500)  # a column of mean exactly 0
+        q = torch.cat([torch.randn(400, 8, generator=g), lib.mean(0, keepdim=True)])
+        q[-1, 2] = 1e-44  # centred: 1e-44 in one coordinate, 0 elsewhere
+        fallbacks, fp32 = [], kernels.smallest_k_update
+        monkeypatch.setattr(kernels, "smallest_k_update", lambda t, *a: (fallbacks.append(t.shape[0]), fp32(t, *a)))
+        _, i = knn_search(q, lib, 5)
+        assert torch.equal(i, _brute64(q, lib, 5)[1])
+        assert sum(fallbacks) < 0.05 * len(q)
+        lib[5, 3] = float("nan")
+        assert knn_tiles.PreparedLibrary(lib).quantised(5) is None
+        _, i = knn_search(q[:100], lib, 5)
+        assert (i != 5).all() and torch.equal(i, self._float32(q[:100], lib, 5, monkeypatch)[1])
+
     def test_taken_only_where_it_applies(self, int8_from, monkeypatch):
         knn_tiles = int8_from(1_000)
         lib = torch.randn(2_000, 8)
@@ -420,6 +445,11 @@ class TestInt8Path:
         copy = pickle.loads(pickle.dumps(clf))
         assert copy.prepared_._quantised is None
         assert np.array_equal(copy.kneighbors(q, return_distance=False), before)
+        old = copy.prepared_  # as pickled before the int8 path: no lock, no int8 form
+        state = {k: v for k, v in old.__dict__.items() if k not in ("_lock", "_quantised")}
+        revived = type(old).__new__(type(old))
+        revived.__setstate__(state)
+        assert revived.quantised(5) is not None
 
     def test_nearest_candidates_sorts_direct_distances_ties_to_the_lower_row(self):
         from asas_torch.kernels import nearest_candidates
@@ -445,6 +475,8 @@ class TestInt8Path:
             lower_bound_update(torch.zeros(4, 10, dtype=torch.int32), 0, 5, terms, cols[:3], v, i)
         with pytest.raises(ValueError, match="do not fit"):
             nearest_candidates(torch.zeros(5, 2), torch.zeros(4, 3), torch.zeros(4, 3, dtype=torch.int64), v, i)
+        with pytest.raises(ValueError, match=r"must lie in \[0, 5\)"):
+            nearest_candidates(torch.zeros(5, 2), torch.zeros(4, 2), torch.full((4, 3), 5, dtype=torch.int64), v, i)
 
 
 class TestVote:

@@ -96,7 +96,8 @@ def knn_search(
         library_sq_norms: optional precomputed ``(N,)`` squared row norms.
         exact: recompute the winners' distances directly and re-sort them
             (True); False keeps the expanded-form distances and order, which
-            is all a vote needs (the int8 path's are direct already).
+            is all a vote needs (on the int8 path: the direct distance, less
+            and then plus ``|q|^2``).
 
     Returns:
         ``(distances, indices)``, both ``(M, k)`` on the library's device,

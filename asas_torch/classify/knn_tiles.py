@@ -27,10 +27,15 @@ quarter of the float32 product's cost, and stay exact by a certificate
    (1 in 20,000 standard-normal queries at 100,000 rows) is searched again
    by the float32 path.
 
-The result is the same neighbours as the float32 path, up to float32 ties
-(rows whose distances differ by less than float32 resolves: the int8 path
-orders them by direct distance, then row; the float32 path by the expanded
-form).
+The result is every query's exact ``k`` nearest, up to float32 ties (rows
+whose distances differ by less than float32 resolves), ordered by the
+direct distance, then row. The float32 path selects by the expanded form
+``|l|^2 - 2 q.l``, which loses digits where the rows lie far from the origin
+against their spacing; on well-conditioned data the two give the same
+neighbours up to those ties, but on such data the float32 path can be
+wrong where the int8 path (centred) is not, so a query's neighbours can
+then depend on whether its search was large. A library holding NaN or inf
+(or too large to square in float32) keeps the float32 path.
 """
 
 from __future__ import annotations
@@ -148,6 +153,7 @@ class PreparedLibrary:
 
     def __setstate__(self, state: dict) -> None:
         self.__dict__.update(state)
+        self.__dict__.setdefault("_quantised", None)  # pickled before the int8 path
         self._lock = threading.Lock()
 
     def quantised(self, k: int) -> QuantisedLibrary | None:
@@ -159,7 +165,7 @@ class PreparedLibrary:
         with self._lock:
             if self._quantised is None:
                 self._quantised = QuantisedLibrary(self)
-        return self._quantised
+        return self._quantised if self._quantised.finite else None
 
     @property
     def flat(self) -> torch.Tensor:
@@ -171,8 +177,9 @@ class PreparedLibrary:
 def _quantise(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Rows as int8 times a scale: ``(a, s, |x - s a|)`` (int8, and per row
     the scale and the norm of the rounding residual)."""
-    amax = x.abs().amax(1)
-    s = torch.where(amax > 0, amax / 127.0, torch.ones_like(amax))
+    # The smallest normal float as the least scale: a row of zeros, or one so
+    # small that max|x| / 127 underflows, still divides to finite values.
+    s = (x.abs().amax(1) / 127.0).clamp_min_(torch.finfo(x.dtype).tiny)
     a = torch.round(x / s[:, None]).clamp_(-127, 127)
     err = (x - a * s[:, None]).norm(dim=1)
     return a.to(torch.int8), s, err
@@ -186,11 +193,16 @@ class QuantisedLibrary:
     Attributes:
         mean: ``(D,)`` the library mean (queries are centred on it too).
         tiles: ``(n_tiles, D, T)`` int8 rows, one column per library row.
-        columns: ``(n_tiles, 4, T)`` float32: scale, residual norm, norm of
-            the int8 row times its scale, and squared norm of the centred
-            row (+inf in padding columns).
-        max_norm: the largest centred row norm; rho: the certificate's
-            relative float32 slack.
+        columns: ``(n_tiles, 4, T)`` float32: scale ``s``, residual norm
+            plus slack ``|e_l| + rho |l'|``, norm of the int8 row times its
+            scale ``|s b|``, and squared norm of the centred row times
+            ``1 - rho`` (+inf in padding columns).
+        rho: the relative float32 slack of the bounds: with the columns
+            above, the kernel's bound is the exact one less
+            ``rho (|q'| + |l'|)^2`` but for ``rho |q'|^2``, which the
+            certificate subtracts.
+        finite: whether every term is finite (a library holding NaN or inf,
+            or too large to square in float32, keeps the float32 path).
     """
 
     def __init__(self, prepared: PreparedLibrary):
@@ -205,14 +217,19 @@ class QuantisedLibrary:
         flat[:, :n] = a.T
         self.tiles = flat.view(dim, n_tiles, prepared.width).permute(1, 0, 2).contiguous()
         sq = (centred * centred).sum(1)
+        # Rounding in the centring, the bound's arithmetic and the direct
+        # distances: a few ulps of (|q'| + |l'|)^2, and D for the sums (the
+        # worst measured on adversarial data: 2.4 ulps). Per row, so that one
+        # far row does not loosen every bound: (|q'| + |l'|)^2 = |q'|^2 +
+        # 2 |q'| |l'| + |l'|^2, the middle term joins the residual's.
+        self.rho = (256 + 4 * dim) * 2.0 ** -24
         cols = torch.zeros(4, n_tiles * prepared.width)
         cols[3] = float("inf")
-        cols[0, :n], cols[1, :n], cols[2, :n], cols[3, :n] = s, err, s * a.float().norm(dim=1), sq
+        cols[0, :n], cols[2, :n] = s, s * a.float().norm(dim=1)
+        cols[1, :n], cols[3, :n] = err + self.rho * sq.sqrt(), sq * (1.0 - self.rho)
         self.columns = cols.view(4, n_tiles, prepared.width).permute(1, 0, 2).contiguous()
-        self.max_norm = float(sq.max().sqrt())
-        # Rounding in the centring, the bound's arithmetic and the direct
-        # distances: a few ulps of (|q'| + |l'|)^2, and D for the sums.
-        self.rho = (256 + 4 * dim) * 2.0 ** -24
+        self.finite = bool(torch.isfinite(self.mean).all() and torch.isfinite(cols[:3, :n]).all()
+                           and torch.isfinite(cols[3, :n]).all())
 
 
 def tiled_search(queries: torch.Tensor, library: PreparedLibrary, vals: torch.Tensor, idx: torch.Tensor) -> None:
@@ -231,7 +248,9 @@ def tiled_search(queries: torch.Tensor, library: PreparedLibrary, vals: torch.Te
         library: the prepared library.
         vals, idx: ``(M, k)`` outputs (dtype of the library, int64): each
             query's ``k`` smallest expanded distances ``|l|^2 - 2 q.l``,
-            sorted, and their library rows (ties: the lower row first).
+            sorted, and their library rows (ties: the lower row first; on
+            the int8 path the direct distance less ``|q|^2``, ordered by the
+            direct distance, then row).
     """
     # The int8 path in large searches only: they amortise building the int8
     # form (about 9 ms at 100,000 x 32, more than a 60-query float32 search).
@@ -293,6 +312,7 @@ def _int8_block(quantised: QuantisedLibrary, vals: torch.Tensor, idx: torch.Tens
             q_norm = centred.norm(dim=1)
             terms = (scale, q_norm, err)
             lo.fill_(float("inf"))
+            c.zero_()  # valid rows even where no bound is kept (a NaN query fails below)
             for t in range(quantised.tiles.shape[0]):
                 torch._int_mm(a, quantised.tiles[t], out=p)
                 lower_bound_update(p, t * quantised.width, quantised.n_groups, terms,
@@ -301,8 +321,10 @@ def _int8_block(quantised: QuantisedLibrary, vals: torch.Tensor, idx: torch.Tens
             # Expanded form of the output: the direct distance less |q|^2.
             vals[s0:s0 + b] = d - (q * q).sum(1, keepdim=True)
             kth = d[:, k - 1]
-            slack = quantised.rho * ((q_norm + quantised.max_norm) ** 2 + kth)
-            bad = (lo[:, kp - 1] - slack <= kth - q_norm * q_norm).nonzero().flatten()
+            q_sq = q_norm * q_norm
+            # Written so that a NaN anywhere fails the certificate.
+            certified = lo[:, kp - 1] - quantised.rho * (q_sq + kth) > kth - q_sq
+            bad = (~certified).nonzero().flatten()
             if len(bad):
                 with lock:
                     failed.append(bad + s0)

@@ -294,4 +294,7 @@ def nearest_candidates(library: torch.Tensor, queries: torch.Tensor, cand: torch
                          f"candidates {c.shape} {c.dtype} and outputs {d.shape} / {o.shape} do not fit")
     if not all(a.flags.c_contiguous for a in (lib, q, c, d, o)):
         raise ValueError("nearest_candidates: every array must be C-contiguous")
+    if c.size and (c.min() < 0 or c.max() >= lib.shape[0]):
+        raise ValueError(f"nearest_candidates: candidate rows must lie in [0, {lib.shape[0]}), "
+                         f"got {c.min()} to {c.max()}")
     run(_nearest_serial, _nearest_parallel, q.shape[0], lib, q, c, d, o)
