@@ -144,10 +144,11 @@ def knn_cost(n_library: int, dim: int = 32, block: int | None = None, int8: bool
 
     if block is None:
         block = knn_tiles._LARGE_BLOCK_ROWS
+    k = 25  # the neighbours of every k-NN benchmark
     if int8 is None:
-        int8 = knn_tiles.takes_int8(n_library, dim, 25, n_queries=n_queries)
+        int8 = knn_tiles.takes_int8(n_library, dim, k, n_queries=n_queries)
     if int8:
-        kp = knn_tiles._candidates(25)
+        kp = knn_tiles._candidates(k)
         return {"flops": 2.0 * dim * n_library + 10.0 * n_library, "path": "int8", "peak_key": "int8_peak",
                 "bytes": dim * F4 + n_library * (dim + 4 * F4) / block + kp * dim * F4,
                 "note": f"query, the int8 library and its four terms per row once per {block}-query block, "

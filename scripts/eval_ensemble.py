@@ -271,38 +271,58 @@ ORACLE = [("cnn", "svm_hog"), ("cnn_tta", "svm_hog"), ("cnn_tta", "svm_hog_texto
           ("cnn_recipes_tta", "cnn_seeds_tta", "svm_hog", "knn_it_hog")]
 
 
-def oracle(fold_dirs, members, steps: int = 10) -> dict | None:
-    """The weights (multiples of 1/``steps``, summing to 1) whose weighted
-    average of probabilities scores the best per-class average on the test
-    cells: how far any tuned weighting could go."""
-    if not all((d / f"{m}.npz").exists() for d in fold_dirs for m in members):
-        return None
-    y = [np.load(d / "labels.npy") for d in fold_dirs]
-    p = [np.stack([np.load(d / f"{m}.npz")["proba"] for m in members]) for d in fold_dirs]
-    grid = [w for w in itertools.product(range(steps + 1), repeat=len(members)) if sum(w) == steps]
+def weighted_score(probas, y, weights) -> dict:
+    """The summary (``summarize``) of the argmax of ``sum_i w_i p_i``."""
+    pred = np.tensordot(np.asarray(weights, dtype=float), np.stack(probas), 1).argmax(1)
+    return summarize(confusion_matrix(np.asarray(y), pred, len(CLASSES)), CLASSES)
+
+
+def best_weights(probas, y, steps: int = 10) -> dict:
+    """The weights (multiples of 1/``steps``, summing to 1; the first best in
+    ``itertools.product`` order) whose weighted average of the probabilities
+    ``probas`` scores the best per-class average on the cells ``y``
+    themselves: how far any tuned weighting could go. Its summary with
+    ``weights``."""
     best = None
-    for w in grid:
-        conf = sum(confusion_matrix(yi, np.tensordot(w, pi, 1).argmax(1), len(CLASSES)) for yi, pi in zip(y, p))
-        m = summarize(conf, CLASSES)
+    for w in itertools.product(range(steps + 1), repeat=len(probas)):
+        if sum(w) != steps:
+            continue
+        m = weighted_score(probas, y, [x / steps for x in w])
         if best is None or m["average"] > best["average"]:
             best = dict(m, weights=[x / steps for x in w])
     return best
+
+
+def oracle(fold_dirs, members, steps: int = 10) -> dict | None:
+    """:func:`best_weights` of ``members`` over the cached folds' test cells."""
+    if not all((d / f"{m}.npz").exists() for d in fold_dirs for m in members):
+        return None
+    y = np.concatenate([np.load(d / "labels.npy") for d in fold_dirs])
+    p = [np.concatenate([np.load(d / f"{m}.npz")["proba"] for d in fold_dirs]) for m in members]
+    return best_weights(p, y, steps)
 
 
 PAIRS = [("cnn", "svm_hog"), ("cnn", "svm_hog_textons"), ("svm_hog", "svm_hog_textons"), ("cnn", "knn_it_hog"),
          ("cnn", "cnn_seed1"), ("cnn", "cnn_drop0.5"), ("cnn", "cnn_all")]
 
 
+def overlap(pa, pb, y) -> dict:
+    """How decorrelated two members' errors are (argmax of probabilities
+    ``pa`` and ``pb`` against ``y``): the share each gets wrong, both get
+    wrong, and the correlation (phi) of the two error indicators (None where
+    a member is never or always wrong)."""
+    ea, eb = np.asarray(pa).argmax(1) != y, np.asarray(pb).argmax(1) != y
+    phi = float(np.corrcoef(ea, eb)[0, 1]) if ea.std() > 0 and eb.std() > 0 else None
+    return {"a_wrong": float(ea.mean()), "b_wrong": float(eb.mean()), "both_wrong": float((ea & eb).mean()), "phi": phi}
+
+
 def error_overlap(fold_dirs, a: str, b: str) -> dict | None:
-    """How decorrelated two members' errors are, over all test cells: the
-    share each gets wrong, both get wrong, and the correlation (phi) of the
-    two error indicators."""
+    """:func:`overlap` of members ``a`` and ``b`` over all cached test cells."""
     if not all((d / f"{m}.npz").exists() for d in fold_dirs for m in (a, b)):
         return None
     y = np.concatenate([np.load(d / "labels.npy") for d in fold_dirs])
-    ea, eb = (np.concatenate([np.load(d / f"{m}.npz")["proba"].argmax(1) for d in fold_dirs]) != y for m in (a, b))
-    return {"a_wrong": float(ea.mean()), "b_wrong": float(eb.mean()), "both_wrong": float((ea & eb).mean()),
-            "phi": float(np.corrcoef(ea, eb)[0, 1])}
+    pa, pb = (np.concatenate([np.load(d / f"{m}.npz")["proba"] for d in fold_dirs]) for m in (a, b))
+    return overlap(pa, pb, y)
 
 
 #: The ensemble broken down by test sol, and the members whose errors are

@@ -77,9 +77,7 @@ def em_priors(p: np.ndarray, steps: int, tol: float = 1e-8) -> np.ndarray:
     n_classes = p.shape[1]
     pi = np.full(n_classes, 1.0 / n_classes)
     for _ in range(steps):
-        q = p * pi
-        q /= q.sum(1, keepdims=True)
-        new = q.mean(0)
+        new = adjust(p, pi).mean(0)
         if np.abs(new - pi).max() < tol:
             return new
         pi = new
@@ -117,6 +115,14 @@ def member_name(members, labels: dict | None = None) -> str:
     return " + ".join(labels.get(m, m) for m in members)
 
 
+def _pooled(batches, predict) -> dict:
+    """The summary of ``predict(batch)``'s labels over ``(y, batch)`` pairs, confusions summed."""
+    conf = np.zeros((len(CLASSES),) * 2, dtype=np.int64)
+    for y, batch in batches:
+        conf += confusion_matrix(y, predict(batch).argmax(1), len(CLASSES))
+    return summarize(conf, CLASSES)
+
+
 def cell_table(cells: LabelledCells, cache: Path, proto: str) -> dict | None:
     """``{member: {variant: summary}}`` on the cell set's test cells, batched per test sol."""
     pairs, _ = ens.folds(cells, proto)
@@ -128,23 +134,19 @@ def cell_table(cells: LabelledCells, cache: Path, proto: str) -> dict | None:
     for members in CELL_MEMBERS:
         if not all((d / f"{m}.npz").exists() for d in dirs for m in members):
             continue
-        row = {}
-        for name, steps, keep in VARIANTS:
-            conf = np.zeros((len(CLASSES),) * 2, dtype=np.int64)
-            for (_, te), d in zip(pairs, dirs):
-                y = np.load(d / "labels.npy")
-                p = np.mean([np.load(d / f"{m}.npz")["proba"] for m in members], 0)
-                conf += confusion_matrix(y, per_batch(p, sols[te], steps, keep).argmax(1), len(CLASSES))
-            row[name] = summarize(conf, CLASSES)
-        out[member_name(members)] = row
+        folds = [(np.load(d / "labels.npy"), (np.mean([np.load(d / f"{m}.npz")["proba"] for m in members], 0),
+                                              sols[te])) for (_, te), d in zip(pairs, dirs)]
+        out[member_name(members)] = {name: _pooled(folds, lambda b, st=steps, k=keep: per_batch(*b, st, k))
+                                     for name, steps, keep in VARIANTS}
     return out
 
 
 def scene_table(cells: LabelledCells, folder: CellFolder, cache: Path, proto: str) -> dict | None:
     """``{member: {way: {variant: summary}}}`` on the test cells of the whole
-    scenes; ways: ``cell set`` (priors from the sol's test cells of the cell
-    set, all of them, as in the cells table) and ``whole scenes`` (priors
-    from every grid cell of the sol's scenes)."""
+    scenes; ways: ``no adaptation``, ``priors from the cell set`` (from the
+    sol's test cells of the cell set, all of them, as in the cells table)
+    and ``priors from the whole scenes`` (from every grid cell of the sol's
+    scenes)."""
     pairs, _ = ens.folds(cells, proto)
     files = [cache / proto / f"fold{i}.npz" for i in range(len(pairs))]
     if not all(f.exists() for f in files):
@@ -152,31 +154,39 @@ def scene_table(cells: LabelledCells, folder: CellFolder, cache: Path, proto: st
     scene_of = np.asarray(folder.meta["scene"])
     sols = np.asarray(cells.sols)
     sol_of_scene = {s: int(v) for s, v in zip(scene_of, sols)}
+    loaded = []
+    for (_, te), f in zip(pairs, files):
+        z = dict(np.load(f))
+        assert np.array_equal(z["test_index"], te), f"{f}: test cells differ from the fold's"
+        grid_scenes = np.array([k.split("|")[0] for k in z["grid_keys"]])
+        z["grid_sols"] = np.array([sol_of_scene[s] for s in grid_scenes])
+        z["in_scene"] = np.isin(scene_of[te], np.unique(grid_scenes))
+        z["sols"] = sols[te]
+        loaded.append(z)
     out = {}
     for members in SCENE_MEMBERS:
-        if not all(f"test_{m}" in np.load(f).files for f in files for m in members):
+        if not all(f"test_{m}" in z for z in loaded for m in members):
             continue
-        row: dict = {"no adaptation": {}, "priors from the cell set": {}, "priors from the whole scenes": {}}
-        for name, steps, keep in VARIANTS[1:]:
-            confs = {way: np.zeros((len(CLASSES),) * 2, dtype=np.int64) for way in row}
-            for (_, te), f in zip(pairs, files):
-                z = np.load(f)
-                assert np.array_equal(z["test_index"], te), f"{f}: test cells differ from the fold's"
-                p = np.mean([z[f"test_{m}"] for m in members], 0)
-                g = np.mean([z[f"grid_{m}"] for m in members], 0)
-                grid_scenes = np.array([k.split("|")[0] for k in z["grid_keys"]])
-                grid_sols = np.array([sol_of_scene[s] for s in grid_scenes])
-                in_scene = np.isin(scene_of[te], np.unique(grid_scenes))
-                y, b = z["labels"][in_scene], sols[te]
-                from_cells = per_batch(p, b, steps, keep)[in_scene]
-                from_scenes = per_batch(p[in_scene], b[in_scene], steps, keep, g, grid_sols)
-                confs["no adaptation"] += confusion_matrix(y, p[in_scene].argmax(1), len(CLASSES))
-                confs["priors from the cell set"] += confusion_matrix(y, from_cells.argmax(1), len(CLASSES))
-                confs["priors from the whole scenes"] += confusion_matrix(y, from_scenes.argmax(1), len(CLASSES))
-            for way, conf in confs.items():
-                row[way][name] = summarize(conf, CLASSES)
-        row["no adaptation"] = {"none": row["no adaptation"][VARIANTS[1][0]]}
-        out[member_name(members, SCENE_LABELS)] = row
+        # Per fold: the scene cells' labels and (all test cells' and the grid
+        # cells' mean probabilities, the fold's arrays).
+        folds = [(z["labels"][z["in_scene"]], (np.mean([z[f"test_{m}"] for m in members], 0),
+                                              np.mean([z[f"grid_{m}"] for m in members], 0), z)) for z in loaded]
+
+        def from_cells(b, steps, keep):
+            p, _, z = b
+            return per_batch(p, z["sols"], steps, keep)[z["in_scene"]]
+
+        def from_scenes(b, steps, keep):
+            p, g, z = b
+            m = z["in_scene"]
+            return per_batch(p[m], z["sols"][m], steps, keep, g, z["grid_sols"])
+
+        out[member_name(members, SCENE_LABELS)] = {
+            "no adaptation": {"none": _pooled(folds, lambda b: b[0][b[2]["in_scene"]])},
+            "priors from the cell set": {n: _pooled(folds, lambda b, s=st, k=kp: from_cells(b, s, k))
+                                         for n, st, kp in VARIANTS[1:]},
+            "priors from the whole scenes": {n: _pooled(folds, lambda b, s=st, k=kp: from_scenes(b, s, k))
+                                             for n, st, kp in VARIANTS[1:]}}
     return out
 
 

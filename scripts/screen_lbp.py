@@ -54,7 +54,6 @@ sols, positions in the ``runs/ensemble`` fold), ``runs/lbp/run.json``,
 from __future__ import annotations
 
 import argparse
-import itertools
 import json
 import sys
 import time
@@ -412,32 +411,22 @@ def score(probas, y, groups) -> dict:
     return summary(y, np.mean(probas, axis=0).argmax(1), groups)
 
 
-def error_overlap(pa, pb, y) -> dict:
-    """Shares of cells A, B, both get wrong (argmax), and phi: the correlation of the two error indicators."""
-    ea, eb = np.asarray(pa).argmax(1) != y, np.asarray(pb).argmax(1) != y
-    phi = float(np.corrcoef(ea, eb)[0, 1]) if ea.std() > 0 and eb.std() > 0 else None
-    return {"a_wrong": float(ea.mean()), "b_wrong": float(eb.mean()), "both_wrong": float((ea & eb).mean()), "phi": phi}
+#: Shares of cells A, B, both get wrong, and phi (eval_ensemble's).
+error_overlap = ee.overlap
+
+
+def _kept(s: dict) -> dict:
+    return {k: s[k] for k in ("average", "minimum", "per_class", "weights") if k in s}
 
 
 def weighted(probas, y, weights) -> dict:
-    """Per-class summary of the argmax of ``sum_i w_i p_i``."""
-    pred = np.tensordot(np.asarray(weights, dtype=float), np.stack(probas), 1).argmax(1)
-    s = summarize(confusion_matrix(np.asarray(y), pred, len(CLASSES)), CLASSES)
-    return {"average": s["average"], "minimum": s["minimum"], "per_class": s["per_class"]}
+    """Per-class summary of the argmax of ``sum_i w_i p_i`` (eval_ensemble's)."""
+    return _kept(ee.weighted_score(probas, y, weights))
 
 
 def oracle(probas, y, steps: int = 10) -> dict:
-    """The weights (multiples of 1/``steps`` summing to 1; the first best in
-    ``itertools.product`` order) whose weighted mean scores the best
-    per-class average on these very cells: an upper bound, not a method."""
-    best = None
-    for w in itertools.product(range(steps + 1), repeat=len(probas)):
-        if sum(w) != steps:
-            continue
-        s = weighted(probas, y, [x / steps for x in w])
-        if best is None or s["average"] > best["average"]:
-            best = dict(s, weights=[x / steps for x in w])
-    return best
+    """The best weights on these very cells (eval_ensemble's): an upper bound, not a method."""
+    return _kept(ee.best_weights(probas, y, steps))
 
 
 def rows(members) -> list[tuple]:

@@ -228,8 +228,7 @@ class QuantisedLibrary:
         cols[0, :n], cols[2, :n] = s, s * a.float().norm(dim=1)
         cols[1, :n], cols[3, :n] = err + self.rho * sq.sqrt(), sq * (1.0 - self.rho)
         self.columns = cols.view(4, n_tiles, prepared.width).permute(1, 0, 2).contiguous()
-        self.finite = bool(torch.isfinite(self.mean).all() and torch.isfinite(cols[:3, :n]).all()
-                           and torch.isfinite(cols[3, :n]).all())
+        self.finite = bool(torch.isfinite(self.mean).all() and torch.isfinite(cols[:, :n]).all())
 
 
 def tiled_search(queries: torch.Tensor, library: PreparedLibrary, vals: torch.Tensor, idx: torch.Tensor) -> None:

@@ -176,11 +176,8 @@ def _lower_bound_row(prod, c, q_norm, q_err, scale, err, norm, sq, row, gm, n_gr
     # (the notation of lower_bound_update), written to ``row``, with the
     # minima of the strided groups in the same pass.
     two = np.float32(2.0)
-    for j in range(n_groups):
-        x = sq[j] - two * (c * scale[j] * np.float32(prod[j]) + q_norm * err[j] + q_err * norm[j])
-        row[j] = x
-        gm[j] = x
-    for o in range(n_groups, row.shape[0], n_groups):
+    gm[:] = np.inf
+    for o in range(0, row.shape[0], n_groups):
         p, r = prod[o:o + n_groups], row[o:o + n_groups]
         s_, e_, l_, q_ = scale[o:o + n_groups], err[o:o + n_groups], norm[o:o + n_groups], sq[o:o + n_groups]
         for j in range(n_groups):
