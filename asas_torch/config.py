@@ -116,9 +116,8 @@ class DescriptorConfig:
     hog_mirror: bool = True
     #: Convolution path for the filter banks: "auto" picks the fastest
     #: measured path (GIST: the banded CPU kernel of the separable Gabor
-    #: rows/columns for kernels up to half the cell, their GEMM form above
-    #: and off the CPU; MR8: FFT), or force one ("separable" and "banded"
-    #: apply to GIST only).
+    #: rows/columns, their GEMM form off the CPU and under autograd; MR8:
+    #: FFT), or force one ("separable" and "banded" apply to GIST only).
     conv: Literal["auto", "direct", "fft", "separable", "banded"] = "auto"
     #: Lloyd iterations (at most) for the texton k-means.
     kmeans_iters: int = 100

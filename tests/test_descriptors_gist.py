@@ -185,13 +185,36 @@ class TestGISTBandedKernel:
         assert rel_err(many.double().numpy(), ref.numpy()) < 1e-5
         torch.testing.assert_close(few, many[:8], rtol=1e-6, atol=0)
 
-    def test_auto_takes_it_on_cpu_for_small_kernels(self):
+    def test_blocks_of_cells_are_independent(self):
+        # The kernel filters LANES cells at a time, one per vector lane (the
+        # last block padded with its last cell): a cell's result does not
+        # depend on its block, its lane or the cells beside it, in float32
+        # too, and the serial and parallel kernels agree bit for bit.
+        from asas_torch.kernels.gabor import LANES
+
+        x = torch.from_numpy(textured_cells(2 * LANES + 3, size=50, seed=4)).float()[:, None]
+        threads = torch.get_num_threads()
+        try:
+            torch.set_num_threads(2)
+            every = gist(x, ri="none", conv="banded")
+            shifted = gist(x[3:], ri="none", conv="banded")  # each cell in another lane
+            torch.set_num_threads(1)
+            serial = gist(x, ri="none", conv="banded")
+            one = torch.cat([gist(x[i : i + 1], ri="none", conv="banded") for i in range(len(x))])
+        finally:
+            torch.set_num_threads(threads)
+        torch.testing.assert_close(every, one, rtol=0, atol=0)
+        torch.testing.assert_close(every[3:], shifted, rtol=0, atol=0)
+        torch.testing.assert_close(every, serial, rtol=0, atol=0)
+        assert gist(x[:0], ri="none", conv="banded").shape == (0, 24)
+
+    def test_auto_takes_it_on_cpu(self):
         import importlib
 
         G = importlib.import_module("asas_torch.descriptors.gist")
-        assert G._path("auto", 25, 50, fused=True) == "banded"
-        assert G._path("auto", 25, 50, fused=False) == "separable"
-        assert G._path("auto", 37, 50, fused=True) == "separable"  # sigma 6 in a 50-px cell: the GEMMs win
+        assert G._path("auto", fused=True) == "banded"  # every kernel size (the GEMMs lose even at sigma 6)
+        assert G._path("auto", fused=False) == "separable"
+        assert G._path("fft", fused=True) == "fft"
         x = torch.rand(2, 1, 30, 30, requires_grad=True)
         out = gist(x)  # autograd: the separable GEMMs, differentiable
         out.sum().backward()

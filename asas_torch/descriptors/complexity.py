@@ -72,16 +72,15 @@ def implemented_ops(descriptor, cell_size: int = 50) -> int:
         total = 0.0
         for s in descriptor._bank:
             k = s.kernels.shape[0]
-            path = _path(descriptor.conv, s.side, n)
+            path = _path(descriptor.conv)
             col0_real, last_real = s.real_factors()  # zero products skipped
             if path == "banded":  # per row: the padded columns, then the outputs, each kernel's taps only
-                from asas_torch.kernels.gabor import banded_widths
-
                 u = k // 2 + 1
-                we, wpe = banded_widths(n, s.radius)
-                col = (2 * u - col0_real) * n * wpe * s.side
-                row = (4 * u - 2 * col0_real - 2 * last_real) * n * we * s.side
-                total += 2 * (col + row) + 10 * k * n * n
+                # the last taps (after the groups of four) compute every product, zero factors too
+                last = s.side % 4
+                col = (2 * u - col0_real) * s.side + col0_real * last  # per padded pixel
+                row = (4 * u - 2 * col0_real - 2 * last_real) * s.side + 2 * (col0_real + last_real) * last
+                total += 2 * (col * n * (n + 2 * s.radius) + row * n * n) + 10 * k * n * n
             elif path == "direct":
                 total += 2 * 2 * k * n * n * s.side**2  # real + imaginary, multiply-add
             elif path == "separable":

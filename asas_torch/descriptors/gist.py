@@ -33,27 +33,25 @@ _BUDGET = 12 * 2**20
 _SEPARABLE_BUDGET = 4 * 2**20
 
 
-def _path(conv: str, kernel_side: int, cell_side: int, fused: bool = True) -> str:
+def _path(conv: str, fused: bool = True) -> str:
     """The path ``conv`` takes for one scale; ``fused``: the cells take the
     CPU kernels (:func:`~asas_torch.kernels.fused_cpu`).
 
-    "auto": the banded CPU kernel where the cells take the fused kernels and
-    the kernel is at most half the cell's (smaller) side, else the separable
-    GEMM form (other devices, autograd, kernels near the cell's size: the
-    banded kernel's work grows with the taps, the GEMMs' with the cell).
-    Measured on 2 cores (AMD EPYC, AVX2), 50x50 cells, alternating in one
-    process: at the default sigmas 1, 2, 4 (7 to 25 taps) banded 3,505-4,909
-    cells/s against separable 2,592-3,389 (100,000 cells, five runs; one
-    thread about equal: the kernel does 40 % of the GEMMs' multiply-adds at
-    about a third of their rate, and scales over the cores where the GEMMs
-    gain 1.2-1.35x); at sigma 6 alone (37 taps) separable 6,935-9,489
-    against banded 4,448-7,349 (4,096 cells, four alternations). Before the
-    banded kernel, separable won at every scale (7x7 kernels 104 us per cell
-    and scale against 159 us for one conv2d; 13x13 to 37x37 83-93 us).
-    ``scripts/bench_descriptors.py --conv-sweep`` reruns the per-scale sweep.
+    "auto": the banded CPU kernel wherever the cells take the fused kernels,
+    else the separable GEMM form (other devices, autograd). Since the banded
+    kernel filters 8 cells at a time with the vector lanes across them, it
+    wins at every kernel size against the GEMMs, which multiply the whole
+    band matrices. Measured on 2 threads of an AMD EPYC (Zen 5), 4,096 cells,
+    four alternations in one process: sigma 6 (37 taps) on 50-px cells
+    22,882 cells/s against 11,010 separable, on 40 / 64 / 100-px cells
+    36,962 / 16,172 / 7,280 against 20,351 / 6,336 / 1,925; sigma 4 (25
+    taps) on 26-px cells 116,732 against 77,659. (The kernel before, one
+    cell at a time with the lanes along its rows, lost to the GEMMs from
+    kernels of more than half the cell's side: sigma 6 on 50-px cells
+    4,448-7,349 against 6,935-9,489.) ``scripts/bench_descriptors.py --conv-sweep`` reruns the per-scale sweep.
     """
     if conv == "auto":
-        return "banded" if fused and 2 * kernel_side <= cell_side else "separable"
+        return "banded" if fused else "separable"
     return conv
 
 
@@ -252,7 +250,7 @@ def _gabor_mean_magnitude(cells: torch.Tensor, scale: _GaborScale, conv: str) ->
     n = scale.kernels.shape[0]
     h, w = cells.shape[-2:]
     fused = fused_cpu(cells)
-    path = _path(conv, scale.side, min(h, w), fused)
+    path = _path(conv, fused)
     if path == "banded":
         if not fused:
             raise ValueError("conv='banded' is the CPU kernel (no autograd); use 'separable' or 'auto' for "
@@ -306,12 +304,11 @@ def gist(
         ri: "none", "local" or "global".
         window: kernel window in multiples of sigma (6).
         conv: "auto" (the fastest measured: "banded" on the CPU without
-            autograd for kernels up to half the cell's side, "separable"
-            elsewhere), "direct" (the reference:
+            autograd, "separable" elsewhere), "direct" (the reference:
             ``kornia.filters.filter2d``), "fft", "separable" (column then
             row pass as matrix products, exact for the isotropic Gabor) or
-            "banded" (the same two passes per cell, only each kernel's taps,
-            in a compiled CPU kernel).
+            "banded" (the same two passes, only each kernel's taps, in a
+            compiled CPU kernel, 8 cells at a time).
 
     Returns:
         ``(B, len(scales) * n_orientations)``.

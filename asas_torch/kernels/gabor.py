@@ -1,13 +1,14 @@
 """Fused CPU kernels (Numba) of GIST.
 
-- :func:`gabor_banded_mean_magnitudes`: the whole filtering of one scale per
-  cell, while the cell is in cache: the mirror-padded cell, the column pass
-  of each unique orientation's complex kernel (only its ``2 r + 1`` taps,
-  where the GEMM form multiplies the whole ``h x h`` band matrix), the row
-  pass into the four real products of the orientation and of its conjugate
-  partner, and their mean magnitudes. No full-size intermediate leaves the
-  core, and the cells are spread over the threads (the GEMM form splits
-  each product over them instead, which gained 1.2-1.35x on two cores).
+- :func:`gabor_banded_mean_magnitudes`: the whole filtering of one scale,
+  :data:`LANES` cells at a time with the vector lanes across them: the
+  mirror-padded block, the column pass of each unique orientation's complex
+  kernel (only its ``2 r + 1`` taps, where the GEMM form multiplies the
+  whole ``h x h`` band matrix), the row pass into the four real products of
+  the orientation and of its conjugate partner, and their mean magnitudes.
+  No full-size intermediate leaves the core, and the blocks are spread over
+  the threads (the GEMM form splits each product over them instead, which
+  gained 1.2-1.35x on two cores).
 - :func:`gabor_mean_magnitudes`: the mean magnitude of the recombined
   separable Gabor responses of the GEMM path, in one pass per cell.
 """
@@ -20,7 +21,7 @@ import numba
 import numpy as np
 import torch
 
-from ._common import OPTS, run
+from ._common import OPTS, chunk, run
 
 __all__ = ['gabor_mean_magnitudes', 'gabor_banded_mean_magnitudes']
 
@@ -98,98 +99,16 @@ def gabor_mean_magnitudes(prod: torch.Tensor, n_cells: int, n_orientations: int)
 
 
 # --------------------------------------------------------------------------
-# The banded path: the filtering itself, per cell
+# The banded path: the filtering itself, LANES cells at a time
 # --------------------------------------------------------------------------
 
-#: Row widths are rounded up to this many values (the AVX2 float vector), so
-#: the compiled loops run on whole vectors (measured a little faster than the
-#: exact widths, within the noise); the extra columns are zeros in, ignored out.
-_LANES = 8
-
-
-@numba.njit(**OPTS)
-def _column_pass(xp, y, kr, ki, complex_kernel, zr, zi):  # pragma: no cover - compiled
-    # zr[x] + i zi[x] = sum_s (kr[s] + i ki[s]) xp[y + s, x] over the padded
-    # row; taps four at a time, so each output is loaded and stored once
-    # per four taps. (xp indexed as 2-D: the same loops over flat offsets
-    # did not vectorise, 6x slower.)
-    taps, wpe = kr.shape[0], xp.shape[1]
-    groups = taps // 4 * 4
-    for s in range(0, groups, 4):
-        k0, k1, k2, k3 = kr[s], kr[s + 1], kr[s + 2], kr[s + 3]
-        y0 = y + s
-        if complex_kernel:
-            i0, i1, i2, i3 = ki[s], ki[s + 1], ki[s + 2], ki[s + 3]
-            for x in range(wpe):
-                v0, v1, v2, v3 = xp[y0, x], xp[y0 + 1, x], xp[y0 + 2, x], xp[y0 + 3, x]
-                re = k0 * v0 + k1 * v1 + k2 * v2 + k3 * v3
-                im = i0 * v0 + i1 * v1 + i2 * v2 + i3 * v3
-                if s == 0:
-                    zr[x] = re
-                    zi[x] = im
-                else:
-                    zr[x] += re
-                    zi[x] += im
-        else:
-            for x in range(wpe):
-                re = k0 * xp[y0, x] + k1 * xp[y0 + 1, x] + k2 * xp[y0 + 2, x] + k3 * xp[y0 + 3, x]
-                if s == 0:
-                    zr[x] = re
-                else:
-                    zr[x] += re
-    for s in range(groups, taps):
-        k0, i0 = kr[s], ki[s]
-        y0 = y + s
-        for x in range(wpe):
-            v = xp[y0, x]
-            if s == 0:
-                zr[x] = k0 * v
-                zi[x] = i0 * v
-            else:
-                zr[x] += k0 * v
-                zi[x] += i0 * v
-
-
-@numba.njit(**OPTS)
-def _row_pass(zr, zi, kr, ki, we, a, b, cc, d, kind):  # pragma: no cover - compiled
-    # a = zr (x) kr, b = zi (x) ki, cc = zi (x) kr, d = zr (x) ki, with
-    # (f (x) k)[x] = sum_s k[s] f[x + s]; kind 1: zi = 0 (b, cc not
-    # computed), kind 2: ki = 0 (b, d not computed), kind 0: all four.
-    for x in range(we):
-        a[x] = zr[x] * 0
-        b[x] = a[x]
-        cc[x] = a[x]
-        d[x] = a[x]
-    taps = kr.shape[0]
-    pairs = taps // 2 * 2
-    for s in range(0, pairs, 2):  # taps two at a time: half the loads and stores of the outputs
-        k0, k1, i0, i1 = kr[s], kr[s + 1], ki[s], ki[s + 1]
-        if kind == 1:
-            for x in range(we):
-                v0, v1 = zr[x + s], zr[x + s + 1]
-                a[x] += k0 * v0 + k1 * v1
-                d[x] += i0 * v0 + i1 * v1
-        elif kind == 2:
-            for x in range(we):
-                a[x] += k0 * zr[x + s] + k1 * zr[x + s + 1]
-                cc[x] += k0 * zi[x + s] + k1 * zi[x + s + 1]
-        else:
-            for x in range(we):
-                v0, v1 = zr[x + s], zr[x + s + 1]
-                w0, w1 = zi[x + s], zi[x + s + 1]
-                a[x] += k0 * v0 + k1 * v1
-                b[x] += i0 * w0 + i1 * w1
-                cc[x] += k0 * w0 + k1 * w1
-                d[x] += i0 * v0 + i1 * v1
-    for s in range(pairs, taps):
-        k0, i0 = kr[s], ki[s]
-        for x in range(we):
-            vr = zr[x + s]
-            vi = zi[x + s]
-            a[x] += k0 * vr
-            b[x] += i0 * vi
-            cc[x] += k0 * vi
-            d[x] += i0 * vr
+#: Cells filtered together: the vector lanes of every loop run across them
+#: (value ``l`` of pixel ``(y, x)`` is cell ``l``'s), so each loop covers a
+#: whole padded row of all of them, with no remainder across a row's width.
+#: 8 float32 (one 256-bit vector) measured faster than 16 (one AVX-512
+#: vector: the padded block no longer fits the level-2 cache's share as
+#: well) and 32, and than one cell with the lanes along its row (below).
+LANES = 8
 
 
 @numba.njit(**OPTS)
@@ -204,84 +123,231 @@ def _mirror(j, n):  # pragma: no cover - compiled
 
 
 @numba.njit(**OPTS)
-def _cell_banded(x, c, r, colr, coli, rowr, rowi, n, col0_real, last_real, out,
-                 xp, zr, zi, a, b, cc, d):  # pragma: no cover - compiled
+def _pack(x, c0, r, xp):  # pragma: no cover - compiled
+    # xp[yy, xx L + l] = cell c0 + l mirror-padded by r at (yy, xx); past the
+    # last cell the last one again (its outputs are not written).
+    last = x.shape[0] - 1
     h, w = x.shape[1], x.shape[2]
-    wpe = xp.shape[1]  # padded row, rounded up
-    we = a.shape[0]  # row-pass outputs per row, rounded up
-    zero = x[c, 0, 0] - x[c, 0, 0]
-    for yy in range(h + 2 * r):  # the cell, mirror-padded by r; zeros beyond
+    for yy in range(h + 2 * r):
         row = _mirror(yy - r, h)
         for xx in range(w + 2 * r):
-            xp[yy, xx] = x[c, row, _mirror(xx - r, w)]
-        for xx in range(w + 2 * r, wpe):
-            xp[yy, xx] = zero
+            col = _mirror(xx - r, w)
+            o = xx * LANES
+            for lane in range(LANES):
+                xp[yy, o + lane] = x[min(c0 + lane, last), row, col]
+
+
+@numba.njit(**OPTS)
+def _column_pass(xp, y, kr, ki, real, zr, zi):  # pragma: no cover - compiled
+    # zr + i zi = sum_s (kr[s] + i ki[s]) xp[y + s] over the whole padded
+    # row of the LANES cells; taps four at a time (the first group assigns),
+    # then the last three in one pass, else one at a time. real: ki = 0, zi
+    # written only by the last taps (zeros).
+    taps, wp = kr.shape[0], xp.shape[1]
+    groups = taps // 4 * 4
+    for s in range(0, groups, 4):
+        k0, k1, k2, k3 = kr[s], kr[s + 1], kr[s + 2], kr[s + 3]
+        y0 = y + s
+        if real:
+            for j in range(wp):
+                v = k0 * xp[y0, j] + k1 * xp[y0 + 1, j] + k2 * xp[y0 + 2, j] + k3 * xp[y0 + 3, j]
+                if s == 0:
+                    zr[j] = v
+                else:
+                    zr[j] += v
+        else:
+            i0, i1, i2, i3 = ki[s], ki[s + 1], ki[s + 2], ki[s + 3]
+            for j in range(wp):
+                v0, v1, v2, v3 = xp[y0, j], xp[y0 + 1, j], xp[y0 + 2, j], xp[y0 + 3, j]
+                re = k0 * v0 + k1 * v1 + k2 * v2 + k3 * v3
+                im = i0 * v0 + i1 * v1 + i2 * v2 + i3 * v3
+                if s == 0:
+                    zr[j] = re
+                    zi[j] = im
+                else:
+                    zr[j] += re
+                    zi[j] += im
+    single = groups
+    if taps - groups == 3:
+        single = taps
+        s = groups
+        y0 = y + s
+        k0, k1, k2, i0, i1, i2 = kr[s], kr[s + 1], kr[s + 2], ki[s], ki[s + 1], ki[s + 2]
+        for j in range(wp):
+            v0, v1, v2 = xp[y0, j], xp[y0 + 1, j], xp[y0 + 2, j]
+            if s == 0:
+                zr[j] = k0 * v0 + k1 * v1 + k2 * v2
+                zi[j] = i0 * v0 + i1 * v1 + i2 * v2
+            else:
+                zr[j] += k0 * v0 + k1 * v1 + k2 * v2
+                zi[j] += i0 * v0 + i1 * v1 + i2 * v2
+    for s in range(single, taps):
+        k0, i0 = kr[s], ki[s]
+        y0 = y + s
+        for j in range(wp):
+            v = xp[y0, j]
+            if s == 0:
+                zr[j] = k0 * v
+                zi[j] = i0 * v
+            else:
+                zr[j] += k0 * v
+                zi[j] += i0 * v
+
+
+@numba.njit(**OPTS)
+def _row_pass(zr, zi, tr, ti, kind, a, b, cc, d):  # pragma: no cover - compiled
+    # a = zr (x) tr, b = zi (x) ti, cc = zi (x) tr, d = zr (x) ti, with
+    # (f (x) t)[j] = sum_s t[s] f[j + s LANES] over the row's outputs of the
+    # LANES cells; kind 1: zi = 0 (b, cc not computed), kind 2: ti = 0 (b, d
+    # not computed), kind 0: all four. Taps four at a time, then the last
+    # three in one pass, else one at a time.
+    taps, wl = tr.shape[0], a.shape[0]
+    for j in range(wl):
+        a[j] = zr[j] * 0
+        b[j] = a[j]
+        cc[j] = a[j]
+        d[j] = a[j]
+    groups = taps // 4 * 4
+    for s in range(0, groups, 4):
+        k0, k1, k2, k3 = tr[s], tr[s + 1], tr[s + 2], tr[s + 3]
+        i0, i1, i2, i3 = ti[s], ti[s + 1], ti[s + 2], ti[s + 3]
+        o0, o1, o2, o3 = s * LANES, (s + 1) * LANES, (s + 2) * LANES, (s + 3) * LANES
+        if kind == 1:
+            for j in range(wl):
+                v0, v1, v2, v3 = zr[j + o0], zr[j + o1], zr[j + o2], zr[j + o3]
+                a[j] += k0 * v0 + k1 * v1 + k2 * v2 + k3 * v3
+                d[j] += i0 * v0 + i1 * v1 + i2 * v2 + i3 * v3
+        elif kind == 2:
+            for j in range(wl):
+                a[j] += k0 * zr[j + o0] + k1 * zr[j + o1] + k2 * zr[j + o2] + k3 * zr[j + o3]
+                cc[j] += k0 * zi[j + o0] + k1 * zi[j + o1] + k2 * zi[j + o2] + k3 * zi[j + o3]
+        else:
+            for j in range(wl):
+                v0, v1, v2, v3 = zr[j + o0], zr[j + o1], zr[j + o2], zr[j + o3]
+                w0, w1, w2, w3 = zi[j + o0], zi[j + o1], zi[j + o2], zi[j + o3]
+                a[j] += k0 * v0 + k1 * v1 + k2 * v2 + k3 * v3
+                b[j] += i0 * w0 + i1 * w1 + i2 * w2 + i3 * w3
+                cc[j] += k0 * w0 + k1 * w1 + k2 * w2 + k3 * w3
+                d[j] += i0 * v0 + i1 * v1 + i2 * v2 + i3 * v3
+    # The last taps compute all four products: the zero factor of kinds 1
+    # and 2 (zi or ti) adds zeros.
+    single = groups
+    if taps - groups == 3:
+        single = taps
+        s = groups
+        k0, k1, k2, i0, i1, i2 = tr[s], tr[s + 1], tr[s + 2], ti[s], ti[s + 1], ti[s + 2]
+        o0, o1, o2 = s * LANES, (s + 1) * LANES, (s + 2) * LANES
+        for j in range(wl):
+            v0, v1, v2 = zr[j + o0], zr[j + o1], zr[j + o2]
+            w0, w1, w2 = zi[j + o0], zi[j + o1], zi[j + o2]
+            a[j] += k0 * v0 + k1 * v1 + k2 * v2
+            b[j] += i0 * w0 + i1 * w1 + i2 * w2
+            cc[j] += k0 * w0 + k1 * w1 + k2 * w2
+            d[j] += i0 * v0 + i1 * v1 + i2 * v2
+    for s in range(single, taps):
+        k0, i0 = tr[s], ti[s]
+        o0 = s * LANES
+        for j in range(wl):
+            vr = zr[j + o0]
+            vi = zi[j + o0]
+            a[j] += k0 * vr
+            b[j] += i0 * vi
+            cc[j] += k0 * vi
+            d[j] += i0 * vr
+
+
+@numba.njit(**OPTS)
+def _cells_banded(x, c0, r, colr, coli, rowr, rowi, n, col0_real, last_real, out,
+                  xp, zr, zi, a, b, cc, d, sm, sp):  # pragma: no cover - compiled
+    # Cells c0 .. c0 + LANES - 1 (those that exist) of one scale.
+    h, w = x.shape[1], x.shape[2]
+    wl = w * LANES
+    _pack(x, c0, r, xp)
     u_count = colr.shape[0]
     scale = 1.0 / (h * w)
+    zero = xp[0, 0] * 0
     for u in range(u_count):
         real_col = col0_real and u == 0  # theta = 0: Ci = 0
         real_row = last_real and u == u_count - 1  # theta = 90 deg: Ti = 0
         kind = 1 if real_col else (2 if real_row else 0)
         paired = u >= 1 and 2 * u != n
-        sm = zero
-        sp = zero
+        for j in range(wl):
+            sm[j] = zero
+            sp[j] = zero
+        if real_col:
+            for j in range(zi.shape[0]):
+                zi[j] = zero
         for y in range(h):
             # Column pass of row y over every padded column: Z = Cr X + i Ci X;
             # row pass: A = Z_r Tr, B = Z_i Ti, C = Z_i Tr, D = Z_r Ti. The
-            # orientation is (A - B) + i (C + D), its partner (A + B) + i (C - D).
-            _column_pass(xp, y, colr[u], coli[u], not real_col, zr, zi)
-            _row_pass(zr, zi, rowr[u], rowi[u], we, a, b, cc, d, kind)
+            # orientation is (A - B) + i (C + D), its partner (A + B) + i (C - D);
+            # their magnitudes are summed per pixel and lane over the rows.
+            _column_pass(xp, y, colr[u], coli[u], real_col, zr, zi)
+            _row_pass(zr, zi, rowr[u], rowi[u], kind, a, b, cc, d)
             if paired:  # two loops, so each one is branch-free and vectorises
-                for j in range(w):
+                for j in range(wl):
                     p = a[j] - b[j]
                     q = cc[j] + d[j]
                     p2 = a[j] + b[j]
                     q2 = cc[j] - d[j]
-                    sm += math.sqrt(p * p + q * q)
-                    sp += math.sqrt(p2 * p2 + q2 * q2)
+                    sm[j] += math.sqrt(p * p + q * q)
+                    sp[j] += math.sqrt(p2 * p2 + q2 * q2)
             else:
-                for j in range(w):
+                for j in range(wl):
                     p = a[j] - b[j]
                     q = cc[j] + d[j]
-                    sm += math.sqrt(p * p + q * q)
-        out[c, u] = sm * scale
-        if paired:
-            out[c, n - u] = sp * scale
-
-
-@numba.njit(**OPTS)
-def banded_widths(w, r):  # pragma: no cover - compiled
-    """``(we, wpe)``: the row pass's outputs per row and the padded row of
-    ``w``-pixel rows and radius ``r``, rounded up to whole vectors (what the
-    kernel computes; also called from Python by the cost model)."""
-    we = (w + _LANES - 1) // _LANES * _LANES
-    return we, (we + 2 * r + _LANES - 1) // _LANES * _LANES
+                    sm[j] += math.sqrt(p * p + q * q)
+        for lane in range(min(LANES, out.shape[0] - c0)):
+            tm = zero
+            tp = zero
+            for xx in range(w):
+                tm += sm[xx * LANES + lane]
+                tp += sp[xx * LANES + lane]
+            out[c0 + lane, u] = tm * scale
+            if paired:
+                out[c0 + lane, n - u] = tp * scale
 
 
 @numba.njit(**OPTS)
 def _banded_buffers(h, w, r, dtype):  # pragma: no cover - compiled
-    we, wpe = banded_widths(w, r)
-    return (np.empty((h + 2 * r, wpe), dtype), np.empty(wpe, dtype), np.zeros(wpe, dtype),
-            np.empty(we, dtype), np.empty(we, dtype), np.empty(we, dtype), np.empty(we, dtype))
+    # The padded block, the column pass's row (zi zeroed: a real column
+    # kernel's first taps never write it), the four products and the two
+    # sums, a few hundred kB for LANES cells of 50 px.
+    wp, wl = (w + 2 * r) * LANES, w * LANES
+    return (np.empty((h + 2 * r, wp), dtype), np.empty(wp, dtype), np.zeros(wp, dtype),
+            np.empty(wl, dtype), np.empty(wl, dtype), np.empty(wl, dtype), np.empty(wl, dtype),
+            np.empty(wl, dtype), np.empty(wl, dtype))
 
 
 @numba.njit(**OPTS)
 def _banded_serial(x, r, colr, coli, rowr, rowi, n, col0_real, last_real, out):  # pragma: no cover - compiled
-    xp, zr, zi, a, b, cc, d = _banded_buffers(x.shape[1], x.shape[2], r, x.dtype)
-    for c in range(x.shape[0]):
-        _cell_banded(x, c, r, colr, coli, rowr, rowi, n, col0_real, last_real, out, xp, zr, zi, a, b, cc, d)
+    bufs = _banded_buffers(x.shape[1], x.shape[2], r, x.dtype)
+    for blk in range((x.shape[0] + LANES - 1) // LANES):
+        _cells_banded(x, blk * LANES, r, colr, coli, rowr, rowi, n, col0_real, last_real, out, *bufs)
 
 
 @numba.njit(parallel=True, **OPTS)
-def _banded_parallel(x, r, colr, coli, rowr, rowi, n, col0_real, last_real, out):  # pragma: no cover - compiled
-    for c in numba.prange(x.shape[0]):
-        xp, zr, zi, a, b, cc, d = _banded_buffers(x.shape[1], x.shape[2], r, x.dtype)  # a few kB, per cell
-        _cell_banded(x, c, r, colr, coli, rowr, rowi, n, col0_real, last_real, out, xp, zr, zi, a, b, cc, d)
+def _banded_parallel(x, r, colr, coli, rowr, rowi, n, col0_real, last_real, out,
+                     n_chunks):  # pragma: no cover - compiled
+    blocks = (x.shape[0] + LANES - 1) // LANES
+    for c in numba.prange(n_chunks):
+        start, stop = chunk(c, blocks, n_chunks)
+        bufs = _banded_buffers(x.shape[1], x.shape[2], r, x.dtype)  # once per chunk
+        for blk in range(start, stop):
+            _cells_banded(x, blk * LANES, r, colr, coli, rowr, rowi, n, col0_real, last_real, out, *bufs)
 
 
 def gabor_banded_mean_magnitudes(cells: torch.Tensor, col: np.ndarray, row: np.ndarray, n_orientations: int,
                                  col0_real: bool, last_real: bool) -> torch.Tensor:
     """Mean magnitudes of one scale's complex separable Gabor bank, filtered here.
+
+    The cells go through in blocks of :data:`LANES`, each block mirror-padded
+    into one array whose vector lanes run across its cells; per row, the
+    column pass of each unique orientation's complex kernel over the padded
+    columns and the row pass into the four real products of the orientation
+    and of its conjugate partner, only each kernel's ``2 r + 1`` taps; their
+    magnitudes summed. No full-size intermediate leaves the core; the
+    blocks are spread over the threads.
 
     Args:
         cells: ``(B, 1, h, w)`` real cells (float32 or float64; computed in
@@ -310,6 +376,7 @@ def gabor_banded_mean_magnitudes(cells: torch.Tensor, col: np.ndarray, row: np.n
     dt = x.dtype
     parts = [np.ascontiguousarray(v, dt) for v in (col.real, col.imag, row.real, row.imag)]
     out = np.zeros((x.shape[0], n_orientations), dt)
-    run(_banded_serial, _banded_parallel, x.shape[0], x, r, *parts, n_orientations, bool(col0_real),
-        bool(last_real), out)
+    if x.shape[0]:
+        run(_banded_serial, _banded_parallel, (x.shape[0] + LANES - 1) // LANES, x, r, *parts, n_orientations,
+            bool(col0_real), bool(last_real), out, min_cells=2, chunked=True)
     return torch.from_numpy(out)
