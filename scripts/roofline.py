@@ -249,14 +249,15 @@ def report(rows, peak, bw, e2e, env, int8_peak: float | None = None) -> str:
         "NaN check rides on the output: a non-finite pixel always makes its cell's descriptor non-finite). The "
         "kernel's passes are "
         "scalar-heavy compares and sums over a cache-resident cell, so the stage sits below both roofs.",
-        "- **GIST**: the fused kernel filters each cell while it is in cache: the mirror-padded cell, per row the "
-        "column pass of each unique orientation's complex kernel and the row pass into the four real products of "
-        "the orientation and its conjugate partner (taps four and two at a time), their magnitudes and means. It "
-        "multiplies only each kernel's taps, 7.7 MFLOP per cell where the GEMM form of the same passes "
-        "multiplies the whole 50x50 band matrices (19.4 MFLOP), and it splits the cells over the cores, where "
-        "the GEMMs split each product and gained 1.2-1.35x from the second core. Its loops are "
-        "load- and store-bound on the level-1 cache (the compiler keeps the outputs in memory between taps), "
-        "so it runs at about a third of the GEMM rate.",
+        "- **GIST**: the fused kernel filters 8 cells at a time, the vector lanes across them (a pixel's 8 "
+        "values are the 8 cells'): the mirror-padded block, per row the column pass of each unique orientation's "
+        "complex kernel and the row pass into the four real products of the orientation and its conjugate partner "
+        "(taps four at a time, the last three in one pass), their magnitudes and means. It multiplies only each "
+        "kernel's taps, 7.1 MFLOP per cell where the GEMM form of the same passes multiplies the whole 50x50 band "
+        "matrices (19.4 MFLOP), and it splits the blocks over the cores. Each loop covers a whole padded row of "
+        "all 8 cells; with one cell at a time, as before, the loops were a handful of vector iterations long and "
+        "ran at about a third of the GEMM rate. The large kernel (sigma 4, 25 taps) now runs near the GEMM "
+        "rate; the small ones' short passes (7 and 13 taps) are most of the gap to it.",
         "- **Textons**: the fused CPU path filters each cell as the filters' parity parts (even or odd in rows "
         "and in columns): the correlation of the cell's mirror extension with each part is a real cosine or sine "
         "transform of the cell's spectrum, two GEMMs of 50 deep per part, and the 38 filters are sums of 38 parts "
