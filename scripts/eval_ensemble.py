@@ -431,6 +431,29 @@ def _rate(members, rates: dict) -> float | None:
     return 1.0 / sum(times / rates[keys[k]] for k, times in parts.items())
 
 
+def rel_path(path: Path) -> str:
+    """``path`` relative to the project when it lies inside it (for messages)."""
+    try:
+        return str(Path(path).resolve().relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
+def check_cache(cache: Path, protocols, n_folds: dict, members) -> None:
+    """For the scripts that read this cache (the screens): raise
+    FileNotFoundError naming the first missing file of ``members`` (and of
+    the labels) in ``cache``, ``n_folds[protocol]`` folds per protocol."""
+    for proto in protocols:
+        for i in range(n_folds[proto]):
+            for f in ["labels.npy"] + [f"{m}.npz" for m in members]:
+                path = Path(cache) / proto / f"fold{i}" / f
+                if not path.exists():
+                    raise FileNotFoundError(
+                        f"{rel_path(path)} is missing: this screen reads the cached members of "
+                        "scripts/eval_ensemble.py; run `python scripts/eval_ensemble.py` first (or point "
+                        "--ensemble-cache at its cache)")
+
+
 def _pct(x) -> str:
     return "-" if x is None else f"{100 * x:.1f}"
 

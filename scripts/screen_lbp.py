@@ -291,24 +291,13 @@ def verify_hog(cells: LabelledCells, tr, te, cached: Path) -> dict:
 
 # --- caches -------------------------------------------------------------------------------------------------------
 
-def _rel(path: Path) -> str:
-    try:
-        return str(Path(path).resolve().relative_to(ROOT))
-    except ValueError:
-        return str(path)
+_rel = ee.rel_path
 
 
 def check_ensemble_cache(cache: Path, protocols, n_folds: dict, members=REFERENCE) -> None:
-    """Raise FileNotFoundError naming the first missing file of the cached
-    scripts/eval_ensemble.py members this screen reads."""
-    for proto in protocols:
-        for i in range(n_folds[proto]):
-            for f in ["labels.npy"] + [f"{m}.npz" for m in members]:
-                path = Path(cache) / proto / f"fold{i}" / f
-                if not path.exists():
-                    raise FileNotFoundError(
-                        f"{_rel(path)} is missing: this screen reads the cached members of scripts/eval_ensemble.py; "
-                        "run `python scripts/eval_ensemble.py` first (or point --ensemble-cache at its cache)")
+    """The cached scripts/eval_ensemble.py members this screen reads are all
+    there (else FileNotFoundError naming the first missing file)."""
+    ee.check_cache(cache, protocols, n_folds, members)
 
 
 def compute(args, cache: Path, ens_cache: Path, protocols, features, members, quick: bool) -> dict:
