@@ -251,13 +251,13 @@ def report(rows, peak, bw, e2e, env, int8_peak: float | None = None) -> str:
         "scalar-heavy compares and sums over a cache-resident cell, so the stage sits below both roofs.",
         "- **GIST**: the fused kernel filters 8 cells at a time, the vector lanes across them (a pixel's 8 "
         "values are the 8 cells'): the mirror-padded block, per row the column pass of each unique orientation's "
-        "complex kernel and the row pass into the four real products of the orientation and its conjugate partner "
-        "(taps four at a time, the last three in one pass), their magnitudes and means. It multiplies only each "
-        "kernel's taps, 7.1 MFLOP per cell where the GEMM form of the same passes multiplies the whole 50x50 band "
-        "matrices (19.4 MFLOP), and it splits the blocks over the cores. Each loop covers a whole padded row of "
-        "all 8 cells; with one cell at a time, as before, the loops were a handful of vector iterations long and "
-        "ran at about a third of the GEMM rate. The large kernel (sigma 4, 25 taps) now runs near the GEMM "
-        "rate; the small ones' short passes (7 and 13 taps) are most of the gap to it.",
+        "complex kernel and the row pass into the four real products of the orientation and its conjugate partner, "
+        "their magnitudes and means. It multiplies only each kernel's taps, padded with zero taps to a multiple of "
+        "4 so that every pass takes four at a time (8.0 MFLOP per cell as run, 7.1 without the zero taps, where "
+        "the GEMM form of the same passes multiplies the whole 50x50 band matrices, 19.4 MFLOP), and it splits "
+        "the blocks over the cores. Each loop covers a whole padded row of all 8 cells; with one cell at a time, "
+        "as before, the loops were a handful of vector iterations long and ran at about a third of the GEMM "
+        "rate, and passes of the last one to three taps ran far below the groups of four.",
         "- **Textons**: the fused CPU path filters each cell as the filters' parity parts (even or odd in rows "
         "and in columns): the correlation of the cell's mirror extension with each part is a real cosine or sine "
         "transform of the cell's spectrum, two GEMMs of 50 deep per part, and the 38 filters are sums of 38 parts "

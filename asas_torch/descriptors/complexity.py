@@ -76,11 +76,10 @@ def implemented_ops(descriptor, cell_size: int = 50) -> int:
             col0_real, last_real = s.real_factors()  # zero products skipped
             if path == "banded":  # per row: the padded columns, then the outputs, each kernel's taps only
                 u = k // 2 + 1
-                # the last taps (after the groups of four) compute every product, zero factors too
-                last = s.side % 4
-                col = (2 * u - col0_real) * s.side + col0_real * last  # per padded pixel
-                row = (4 * u - 2 * col0_real - 2 * last_real) * s.side + 2 * (col0_real + last_real) * last
-                total += 2 * (col * n * (n + 2 * s.radius) + row * n * n) + 10 * k * n * n
+                taps = -(-s.side // 4) * 4  # the kernel padded with zero taps to a multiple of 4
+                col = (2 * u - col0_real) * taps  # per padded pixel (pad more columns)
+                row = (4 * u - 2 * col0_real - 2 * last_real) * taps
+                total += 2 * (col * n * (n + taps - 1) + row * n * n) + 10 * k * n * n
             elif path == "direct":
                 total += 2 * 2 * k * n * n * s.side**2  # real + imaginary, multiply-add
             elif path == "separable":

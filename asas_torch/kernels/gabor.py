@@ -140,9 +140,10 @@ def _pack(x, c0, r, xp):  # pragma: no cover - compiled
 @numba.njit(**OPTS)
 def _column_pass(xp, y, kr, ki, real, zr, zi):  # pragma: no cover - compiled
     # zr + i zi = sum_s (kr[s] + i ki[s]) xp[y + s] over the whole padded
-    # row of the LANES cells; taps four at a time (the first group assigns),
-    # then the last three in one pass, else one at a time. real: ki = 0, zi
-    # written only by the last taps (zeros).
+    # row of the LANES cells, taps four at a time (the first group assigns;
+    # the kernels come padded with zero taps to a multiple of 4). real: ki =
+    # 0, zi not written. (The loop over `groups`, not over `taps` itself: with
+    # `range(0, taps, 4)` the compiled passes ran 3-5x slower.)
     taps, wp = kr.shape[0], xp.shape[1]
     groups = taps // 4 * 4
     for s in range(0, groups, 4):
@@ -167,31 +168,6 @@ def _column_pass(xp, y, kr, ki, real, zr, zi):  # pragma: no cover - compiled
                 else:
                     zr[j] += re
                     zi[j] += im
-    single = groups
-    if taps - groups == 3:
-        single = taps
-        s = groups
-        y0 = y + s
-        k0, k1, k2, i0, i1, i2 = kr[s], kr[s + 1], kr[s + 2], ki[s], ki[s + 1], ki[s + 2]
-        for j in range(wp):
-            v0, v1, v2 = xp[y0, j], xp[y0 + 1, j], xp[y0 + 2, j]
-            if s == 0:
-                zr[j] = k0 * v0 + k1 * v1 + k2 * v2
-                zi[j] = i0 * v0 + i1 * v1 + i2 * v2
-            else:
-                zr[j] += k0 * v0 + k1 * v1 + k2 * v2
-                zi[j] += i0 * v0 + i1 * v1 + i2 * v2
-    for s in range(single, taps):
-        k0, i0 = kr[s], ki[s]
-        y0 = y + s
-        for j in range(wp):
-            v = xp[y0, j]
-            if s == 0:
-                zr[j] = k0 * v
-                zi[j] = i0 * v
-            else:
-                zr[j] += k0 * v
-                zi[j] += i0 * v
 
 
 @numba.njit(**OPTS)
@@ -199,8 +175,8 @@ def _row_pass(zr, zi, tr, ti, kind, a, b, cc, d):  # pragma: no cover - compiled
     # a = zr (x) tr, b = zi (x) ti, cc = zi (x) tr, d = zr (x) ti, with
     # (f (x) t)[j] = sum_s t[s] f[j + s LANES] over the row's outputs of the
     # LANES cells; kind 1: zi = 0 (b, cc not computed), kind 2: ti = 0 (b, d
-    # not computed), kind 0: all four. Taps four at a time, then the last
-    # three in one pass, else one at a time.
+    # not computed), kind 0: all four. Taps four at a time (a multiple of 4,
+    # as in the column pass).
     taps, wl = tr.shape[0], a.shape[0]
     for j in range(wl):
         a[j] = zr[j] * 0
@@ -229,31 +205,6 @@ def _row_pass(zr, zi, tr, ti, kind, a, b, cc, d):  # pragma: no cover - compiled
                 b[j] += i0 * w0 + i1 * w1 + i2 * w2 + i3 * w3
                 cc[j] += k0 * w0 + k1 * w1 + k2 * w2 + k3 * w3
                 d[j] += i0 * v0 + i1 * v1 + i2 * v2 + i3 * v3
-    # The last taps compute all four products: the zero factor of kinds 1
-    # and 2 (zi or ti) adds zeros.
-    single = groups
-    if taps - groups == 3:
-        single = taps
-        s = groups
-        k0, k1, k2, i0, i1, i2 = tr[s], tr[s + 1], tr[s + 2], ti[s], ti[s + 1], ti[s + 2]
-        o0, o1, o2 = s * LANES, (s + 1) * LANES, (s + 2) * LANES
-        for j in range(wl):
-            v0, v1, v2 = zr[j + o0], zr[j + o1], zr[j + o2]
-            w0, w1, w2 = zi[j + o0], zi[j + o1], zi[j + o2]
-            a[j] += k0 * v0 + k1 * v1 + k2 * v2
-            b[j] += i0 * w0 + i1 * w1 + i2 * w2
-            cc[j] += k0 * w0 + k1 * w1 + k2 * w2
-            d[j] += i0 * v0 + i1 * v1 + i2 * v2
-    for s in range(single, taps):
-        k0, i0 = tr[s], ti[s]
-        o0 = s * LANES
-        for j in range(wl):
-            vr = zr[j + o0]
-            vi = zi[j + o0]
-            a[j] += k0 * vr
-            b[j] += i0 * vi
-            cc[j] += k0 * vi
-            d[j] += i0 * vr
 
 
 @numba.njit(**OPTS)
@@ -309,19 +260,20 @@ def _cells_banded(x, c0, r, colr, coli, rowr, rowi, n, col0_real, last_real, out
 
 
 @numba.njit(**OPTS)
-def _banded_buffers(h, w, r, dtype):  # pragma: no cover - compiled
-    # The padded block, the column pass's row (zi zeroed: a real column
-    # kernel's first taps never write it), the four products and the two
-    # sums, a few hundred kB for LANES cells of 50 px.
-    wp, wl = (w + 2 * r) * LANES, w * LANES
-    return (np.empty((h + 2 * r, wp), dtype), np.empty(wp, dtype), np.zeros(wp, dtype),
+def _banded_buffers(h, w, r, pad, dtype):  # pragma: no cover - compiled
+    # The padded block (with pad more zero rows and columns, read by the
+    # zero taps), the column pass's row (zi zeroed: a real column kernel
+    # never writes it), the four products and the two sums, a few hundred kB
+    # for LANES cells of 50 px.
+    wp, wl = (w + 2 * r + pad) * LANES, w * LANES
+    return (np.zeros((h + 2 * r + pad, wp), dtype), np.empty(wp, dtype), np.zeros(wp, dtype),
             np.empty(wl, dtype), np.empty(wl, dtype), np.empty(wl, dtype), np.empty(wl, dtype),
             np.empty(wl, dtype), np.empty(wl, dtype))
 
 
 @numba.njit(**OPTS)
 def _banded_serial(x, r, colr, coli, rowr, rowi, n, col0_real, last_real, out):  # pragma: no cover - compiled
-    bufs = _banded_buffers(x.shape[1], x.shape[2], r, x.dtype)
+    bufs = _banded_buffers(x.shape[1], x.shape[2], r, colr.shape[1] - 2 * r - 1, x.dtype)
     for blk in range((x.shape[0] + LANES - 1) // LANES):
         _cells_banded(x, blk * LANES, r, colr, coli, rowr, rowi, n, col0_real, last_real, out, *bufs)
 
@@ -332,7 +284,7 @@ def _banded_parallel(x, r, colr, coli, rowr, rowi, n, col0_real, last_real, out,
     blocks = (x.shape[0] + LANES - 1) // LANES
     for c in numba.prange(n_chunks):
         start, stop = chunk(c, blocks, n_chunks)
-        bufs = _banded_buffers(x.shape[1], x.shape[2], r, x.dtype)  # once per chunk
+        bufs = _banded_buffers(x.shape[1], x.shape[2], r, colr.shape[1] - 2 * r - 1, x.dtype)  # once per chunk
         for blk in range(start, stop):
             _cells_banded(x, blk * LANES, r, colr, coli, rowr, rowi, n, col0_real, last_real, out, *bufs)
 
@@ -345,8 +297,8 @@ def gabor_banded_mean_magnitudes(cells: torch.Tensor, col: np.ndarray, row: np.n
     into one array whose vector lanes run across its cells; per row, the
     column pass of each unique orientation's complex kernel over the padded
     columns and the row pass into the four real products of the orientation
-    and of its conjugate partner, only each kernel's ``2 r + 1`` taps; their
-    magnitudes summed. No full-size intermediate leaves the core; the
+    and of its conjugate partner, only each kernel's ``2 r + 1`` taps (padded
+    with zero taps to a multiple of 4); their magnitudes summed. No full-size intermediate leaves the core; the
     blocks are spread over the threads.
 
     Args:
@@ -374,7 +326,13 @@ def gabor_banded_mean_magnitudes(cells: torch.Tensor, col: np.ndarray, row: np.n
         raise ValueError(f"gabor_banded_mean_magnitudes: {x.shape[1]}x{x.shape[2]} cells are smaller than the "
                          f"{taps}-tap kernels")
     dt = x.dtype
-    parts = [np.ascontiguousarray(v, dt) for v in (col.real, col.imag, row.real, row.imag)]
+    # Zero taps up to a multiple of 4, so that every pass takes four taps at
+    # a time: measured 2.7x faster at 7 taps and 1.2-1.4x at 13 and 25 than
+    # passes of the last one to three taps (which ran far below the groups'
+    # rate), for up to 3 taps' more multiply-adds.
+    padded = -(-taps // 4) * 4
+    parts = [np.ascontiguousarray(np.pad(v, ((0, 0), (0, padded - taps))), dt)
+             for v in (col.real, col.imag, row.real, row.imag)]
     out = np.zeros((x.shape[0], n_orientations), dt)
     if x.shape[0]:
         run(_banded_serial, _banded_parallel, (x.shape[0] + LANES - 1) // LANES, x, r, *parts, n_orientations,
