@@ -298,8 +298,9 @@ def gabor_banded_mean_magnitudes(cells: torch.Tensor, col: np.ndarray, row: np.n
     column pass of each unique orientation's complex kernel over the padded
     columns and the row pass into the four real products of the orientation
     and of its conjugate partner, only each kernel's ``2 r + 1`` taps (padded
-    with zero taps to a multiple of 4); their magnitudes summed. No full-size intermediate leaves the core; the
-    blocks are spread over the threads.
+    with zero taps to a multiple of 4); their magnitudes summed. No
+    full-size intermediate leaves the core; the blocks are spread over the
+    threads.
 
     Args:
         cells: ``(B, 1, h, w)`` real cells (float32 or float64; computed in
