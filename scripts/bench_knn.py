@@ -55,7 +55,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ceiling import knn_cost, measure_ceilings_apart, roof_fraction  # noqa: E402
+from ceiling import knn_cost, measure_ceilings_apart, roof_fraction, roof_peak  # noqa: E402
 
 K, N_CLASSES = 25, 3
 #: Descriptor length by default: 32, the length the issue-15 targets were set
@@ -120,7 +120,8 @@ def bench_search(n_lib: int, n_queries: int, repeats: int, ceil: dict, seed: int
     for name in peers:
         qps = n_queries / wall[name]
         c = cost if name == "ours" else peer_cost
-        roof = roof_fraction(c["flops"], c["bytes"], qps, ceil[c["peak_key"]], ceil["bandwidth"])
+        roof = roof_fraction(c["flops"], c["bytes"], qps, roof_peak(c["peak_key"], ceil["peak"], ceil.get("int8_peak")),
+                             ceil["bandwidth"])
         res["peers"][name] = {"queries_per_s": qps, "queries_per_cpu_s": n_queries / cpu[name],
                               "gflop_per_s": roof["gflops"], "fraction_of_roof": roof["fraction"],
                               "roof_bound": roof["bound"]}

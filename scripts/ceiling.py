@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["best_rate", "gemm_flops", "int8_gemm_ops", "memory_bandwidth", "measure_ceilings", "measure_ceilings_apart", "descriptor_cost", "knn_cost",
+__all__ = ["best_rate", "gemm_flops", "int8_gemm_ops", "memory_bandwidth", "measure_ceilings", "measure_ceilings_apart", "descriptor_cost", "knn_cost", "roof_peak",
            "roof_fraction"]
 
 F4 = 4  # bytes per float32
@@ -142,8 +142,9 @@ def knn_cost(n_library: int, dim: int = 32, block: int | None = None, int8: bool
     product and ``"peak"``."""
     from asas_torch.classify import knn_tiles
 
-    if block is None:
-        block = knn_tiles._LARGE_BLOCK_ROWS
+    if block is None:  # the search's own rule: large searches take the large blocks
+        large = n_queries is None or knn_tiles._large(n_queries)
+        block = knn_tiles._LARGE_BLOCK_ROWS if large else knn_tiles._BLOCK_ROWS
     k = 25  # the neighbours of every k-NN benchmark
     if int8 is None:
         int8 = knn_tiles.takes_int8(n_library, dim, k, n_queries=n_queries)
@@ -157,6 +158,13 @@ def knn_cost(n_library: int, dim: int = 32, block: int | None = None, int8: bool
     moved = dim * F4 + n_library * dim * F4 / block
     return {"flops": flops, "bytes": moved, "path": "float32", "peak_key": "peak",
             "note": f"query, the library once per {block}-query block (the distance tile stays in cache)"}
+
+
+def roof_peak(peak_key: str, peak: float, int8_peak: float | None = None) -> float:
+    """The compute roof of a cost's ``peak_key``: the int8 GEMM's for the
+    k-NN's int8 path, the float32 GEMM's otherwise (and where the int8 one
+    was not measured)."""
+    return int8_peak if peak_key == "int8_peak" and int8_peak else peak
 
 
 def roof_fraction(flops: float | None, moved: float, per_s: float, peak: float, bandwidth: float) -> dict:

@@ -36,7 +36,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from ceiling import best_rate, descriptor_cost, knn_cost, measure_ceilings, roof_fraction  # noqa: E402
+from ceiling import best_rate, descriptor_cost, knn_cost, measure_ceilings, roof_fraction, roof_peak  # noqa: E402
 
 
 # ------------------------------------------------------------------ stages
@@ -147,11 +147,6 @@ def end_to_end(classify_json: Path, rows: list[dict]) -> dict | None:
     return out
 
 
-def _peak(r: dict, peak: float, int8_peak: float | None) -> float:
-    """The roof of a row: the int8 GEMM's for the k-NN's int8 path."""
-    return int8_peak if r.get("peak_key") == "int8_peak" and int8_peak else peak
-
-
 def plot(rows: list[dict], peak: float, bw: float, path: Path, int8_peak: float | None = None) -> Path:
     import matplotlib
 
@@ -214,7 +209,7 @@ def report(rows, peak, bw, e2e, env, int8_peak: float | None = None) -> str:
         "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
-        f = roof_fraction(r["flops"], r["bytes"], r["cells_per_s"], _peak(r, peak, int8_peak), bw)
+        f = roof_fraction(r["flops"], r["bytes"], r["cells_per_s"], roof_peak(r.get("peak_key"), peak, int8_peak), bw)
         if r["flops"] is None:
             lines.append(f"| {r['stage']} | {r['what']} | - | {r['bytes']:,.0f} | - | {r['cells_per_s']:,.0f} | - | "
                          f"{f['gbs']:.2f} | {100 * f['fraction']:.1f} % of bandwidth |")

@@ -75,8 +75,10 @@ def implemented_ops(descriptor, cell_size: int = 50) -> int:
             path = _path(descriptor.conv)
             col0_real, last_real = s.real_factors()  # zero products skipped
             if path == "banded":  # per row: the padded columns, then the outputs, each kernel's taps only
+                from asas_torch.kernels.gabor import padded_taps
+
                 u = k // 2 + 1
-                taps = -(-s.side // 4) * 4  # the kernel padded with zero taps to a multiple of 4
+                taps = padded_taps(s.side)  # zero taps up to a multiple of 4
                 col = (2 * u - col0_real) * taps  # per padded pixel (pad more columns)
                 row = (4 * u - 2 * col0_real - 2 * last_real) * taps
                 total += 2 * (col * n * (n + taps - 1) + row * n * n) + 10 * k * n * n

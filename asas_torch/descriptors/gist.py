@@ -48,7 +48,8 @@ def _path(conv: str, fused: bool = True) -> str:
     taps) on 26-px cells 116,732 against 77,659. (The kernel before, one
     cell at a time with the lanes along its rows, lost to the GEMMs from
     kernels of more than half the cell's side: sigma 6 on 50-px cells
-    4,448-7,349 against 6,935-9,489.) ``scripts/bench_descriptors.py --conv-sweep`` reruns the per-scale sweep.
+    4,448-7,349 against 6,935-9,489.) ``scripts/bench_descriptors.py
+    --conv-sweep`` reruns the per-scale sweep.
     """
     if conv == "auto":
         return "banded" if fused else "separable"

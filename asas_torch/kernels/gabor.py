@@ -23,7 +23,7 @@ import torch
 
 from ._common import OPTS, chunk, run
 
-__all__ = ['gabor_mean_magnitudes', 'gabor_banded_mean_magnitudes']
+__all__ = ['gabor_mean_magnitudes', 'gabor_banded_mean_magnitudes', 'padded_taps']
 
 
 @numba.njit(**OPTS)
@@ -109,6 +109,13 @@ def gabor_mean_magnitudes(prod: torch.Tensor, n_cells: int, n_orientations: int)
 #: vector: the padded block no longer fits the level-2 cache's share as
 #: well) and 32, and than one cell with the lanes along its row (below).
 LANES = 8
+
+
+def padded_taps(taps: int) -> int:
+    """The taps a kernel of ``taps`` is filtered with: padded with zero taps
+    to a multiple of 4, so that every pass takes four at a time (also the
+    cost model's count)."""
+    return -(-taps // 4) * 4
 
 
 @numba.njit(**OPTS)
@@ -260,11 +267,12 @@ def _cells_banded(x, c0, r, colr, coli, rowr, rowi, n, col0_real, last_real, out
 
 
 @numba.njit(**OPTS)
-def _banded_buffers(h, w, r, pad, dtype):  # pragma: no cover - compiled
-    # The padded block (with pad more zero rows and columns, read by the
-    # zero taps), the column pass's row (zi zeroed: a real column kernel
+def _banded_buffers(h, w, r, taps, dtype):  # pragma: no cover - compiled
+    # The padded block (with the taps' zero padding as more zero rows and
+    # columns, read by the zero taps), the column pass's row (zi zeroed: a real column kernel
     # never writes it), the four products and the two sums, a few hundred kB
     # for LANES cells of 50 px.
+    pad = taps - 2 * r - 1
     wp, wl = (w + 2 * r + pad) * LANES, w * LANES
     return (np.zeros((h + 2 * r + pad, wp), dtype), np.empty(wp, dtype), np.zeros(wp, dtype),
             np.empty(wl, dtype), np.empty(wl, dtype), np.empty(wl, dtype), np.empty(wl, dtype),
@@ -273,7 +281,7 @@ def _banded_buffers(h, w, r, pad, dtype):  # pragma: no cover - compiled
 
 @numba.njit(**OPTS)
 def _banded_serial(x, r, colr, coli, rowr, rowi, n, col0_real, last_real, out):  # pragma: no cover - compiled
-    bufs = _banded_buffers(x.shape[1], x.shape[2], r, colr.shape[1] - 2 * r - 1, x.dtype)
+    bufs = _banded_buffers(x.shape[1], x.shape[2], r, colr.shape[1], x.dtype)
     for blk in range((x.shape[0] + LANES - 1) // LANES):
         _cells_banded(x, blk * LANES, r, colr, coli, rowr, rowi, n, col0_real, last_real, out, *bufs)
 
@@ -284,7 +292,7 @@ def _banded_parallel(x, r, colr, coli, rowr, rowi, n, col0_real, last_real, out,
     blocks = (x.shape[0] + LANES - 1) // LANES
     for c in numba.prange(n_chunks):
         start, stop = chunk(c, blocks, n_chunks)
-        bufs = _banded_buffers(x.shape[1], x.shape[2], r, colr.shape[1] - 2 * r - 1, x.dtype)  # once per chunk
+        bufs = _banded_buffers(x.shape[1], x.shape[2], r, colr.shape[1], x.dtype)  # once per chunk
         for blk in range(start, stop):
             _cells_banded(x, blk * LANES, r, colr, coli, rowr, rowi, n, col0_real, last_real, out, *bufs)
 
@@ -331,7 +339,7 @@ def gabor_banded_mean_magnitudes(cells: torch.Tensor, col: np.ndarray, row: np.n
     # a time: measured 2.7x faster at 7 taps and 1.2-1.4x at 13 and 25 than
     # passes of the last one to three taps (which ran far below the groups'
     # rate), for up to 3 taps' more multiply-adds.
-    padded = -(-taps // 4) * 4
+    padded = padded_taps(taps)
     parts = [np.ascontiguousarray(np.pad(v, ((0, 0), (0, padded - taps))), dt)
              for v in (col.real, col.imag, row.real, row.imag)]
     out = np.zeros((x.shape[0], n_orientations), dt)
