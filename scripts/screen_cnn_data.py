@@ -83,8 +83,13 @@ SEEDS = ee.CNN_SEEDS
 #: member -> (extra classes trained and dropped at test time, whether the 100-px quadrants join).
 MEMBERS = {"cnn_soil": (("soil",), False), "cnn_soil_bigrock": (("soil", "big_rock"), False),
            "cnn_quadrants": ((), True)}
+#: The replication (``--replicate``): the best row's member and the CNN on the fold's cells only
+#: (``cnn_plain``, the ensemble page's ``cnn`` trained again here), at seeds the screen did not use.
+REPLICATE_SEEDS = (3, 4, 5)
+REPLICATE_MEMBERS = {"cnn_soil": MEMBERS["cnn_soil"], "cnn_plain": ((), False)}
+TRAINED = {**MEMBERS, **REPLICATE_MEMBERS}
 LABELS = {"cnn_soil": "CNN +soil", "cnn_soil_bigrock": "CNN +soil+big_rock", "cnn_quadrants": "CNN +quadrants",
-          **ee.LABELS}
+          "cnn_plain": "CNN", **ee.LABELS}
 #: Cached members of scripts/eval_ensemble.py scored beside the new ones.
 REFERENCE = ("cnn", "cnn_tta", "cnn_seeds", "cnn_seeds_tta", "svm_hog", "knn_it_hog")
 REFERENCE_ROWS = [("cnn",), ("cnn_tta",), ("cnn_seeds",), ("cnn_seeds_tta",), ("cnn_seeds", "svm_hog"),
@@ -137,7 +142,7 @@ def quadrants(big: LabelledCells, have: set) -> LabelledCells:
 def extra_cells(member: str, cells_root: Path) -> LabelledCells:
     """The extra training cells of ``member`` (labels over ``CLASSES`` + its
     extra classes)."""
-    extra, quads = MEMBERS[member]
+    extra, quads = TRAINED[member]
     if quads:
         have = {cell_position(f)[:3] for f in CellFolder(cells_root).files}
         big = LabelledCells.from_folder(CellFolder(Path(str(cells_root) + "100"), classes=CLASSES))
@@ -239,7 +244,7 @@ def compute(args, cache: Path, ens_cache: Path, protocols, members, seeds, epoch
             test = main.subset(torch.as_tensor(te))
             test_sols = sorted({main.sols[j] for j in te})
             for m in members:
-                classes = CLASSES + list(MEMBERS[m][0])
+                classes = CLASSES + list(TRAINED[m][0])
                 for seed in seeds:
                     if (d / f"{ee.member_file(m, True, seed)}.npz").exists():
                         continue
@@ -283,6 +288,35 @@ def load(cache: Path, ens_cache: Path, n_folds: dict, members, seeds) -> dict:
             folds.append(f)
         data[proto] = folds
     return data
+
+
+def load_replication(cache: Path, data: dict, seeds=REPLICATE_SEEDS) -> bool:
+    """Add the replication's members to ``data`` (from :func:`load`): per fold
+    ``<member>_rep`` (the mean over ``seeds``) and ``<member>_x6`` (with the
+    three seeds of the screen: for ``cnn_plain`` the ensemble page's
+    ``cnn_seeds``), with and without TTA. False (``data`` unchanged) when a
+    file of it is missing."""
+    paths = {(proto, i, m, tta): [cache / proto / f"fold{i}" / f"{ee.member_file(m, tta, s)}.npz" for s in seeds]
+             for proto, folds in data.items() for i in range(len(folds))
+             for m in REPLICATE_MEMBERS for tta in (False, True)}
+    if not all(p.exists() for ps in paths.values() for p in ps):
+        return False
+    for (proto, i, m, tta), ps in paths.items():
+        probas, suffix = data[proto][i]["probas"], "_tta" if tta else ""
+        first = probas["cnn_seeds" + suffix] if m == "cnn_plain" else probas[m + "_seeds" + suffix]
+        probas[m + "_rep" + suffix] = np.mean([np.load(p)["proba"] for p in ps], axis=0)
+        probas[m + "_x6" + suffix] = (first + probas[m + "_rep" + suffix]) / 2
+    return True
+
+
+def replication_rows() -> list[tuple]:
+    """The replication's rows: each seed set of the plain and the soil CNN,
+    alone and with each HOG member, with and without TTA."""
+    out = []
+    for t in ("", "_tta"):
+        for base in ("cnn_seeds", "cnn_plain_rep", "cnn_plain_x6", "cnn_soil_seeds", "cnn_soil_rep", "cnn_soil_x6"):
+            out += [(base + t,), (base + t, "svm_hog"), (base + t, "knn_it_hog")]
+    return out
 
 
 # --- scoring ------------------------------------------------------------------------------------------------------
@@ -331,10 +365,12 @@ _pct = ee._pct
 
 def label(key: str, n_seeds: int = len(SEEDS)) -> str:
     def one(m):
-        base, seeds, tta = m.replace("_tta", ""), "_seeds" in m, m.endswith("_tta")
-        base = base.replace("_seeds", "")
-        if base in MEMBERS:
-            return LABELS[base] + (f" x{n_seeds} seeds" if seeds else "") + (" TTA" if tta else "")
+        tta, base = m.endswith("_tta"), m.removesuffix("_tta")
+        for suffix, text in (("_seeds", f" x{n_seeds} seeds"), ("_rep", " x3 seeds (3-5)"), ("_x6", " x6 seeds")):
+            if base.endswith(suffix) and base.removesuffix(suffix) in TRAINED:
+                return LABELS[base.removesuffix(suffix)] + text + (" TTA" if tta else "")
+        if base in TRAINED:
+            return LABELS[base] + (" TTA" if tta else "")
         return LABELS[m]
     return " + ".join(one(m) for m in key.split(" + "))
 
@@ -366,7 +402,7 @@ def conclusion(res: dict, n_seeds: int = len(SEEDS)) -> str:
 def write_report(res: dict, run: dict, seeds, md_path: Path, command: str) -> None:
     protos = list(run["protocols"])
     extra = "; ".join(f"{label(m, len(seeds))}: " + ", ".join(f"{c} {n:,}" for c, n in counts.items())
-                      for m, counts in run["extra_cells"].items())
+                      for m, counts in run["extra_cells"].items() if m in MEMBERS)
     lines = [
         "# More training data for the CNN, and stacked ensembles (issue 12 screen)", "",
         f"Command: `{command}` (probabilities cached per fold under `runs/cnn_data/`, `--report` rewrites this page "
@@ -384,14 +420,7 @@ def write_report(res: dict, run: dict, seeds, md_path: Path, command: str) -> No
         *[f"- `{p}`: {run['protocols'][p]}." for p in protos], "",
         "Columns: pooled per-class accuracy (%) over the test cells of all folds (confusions summed); **average** "
         "is the per-class average, minimum the worst class.", ""]
-    head = "| method | " + " | ".join(f"{p} **average** | {p} minimum | {p} sand / bedrock / gravel" for p in protos) + " |"
-    lines += [head, "|---|" + "---|" * (3 * len(protos))]
-    for key, r in res["table"].items():
-        cols = []
-        for p in protos:
-            s = r[p]
-            cols += [f"**{_pct(s['average'])}**", _pct(s["minimum"]), " / ".join(_pct(s["per_class"][c]) for c in CLASSES)]
-        lines.append(f"| {label(key, len(seeds))} | " + " | ".join(cols) + " |")
+    lines += table_lines(res["table"], protos, len(seeds))
     if res["stacked"]:
         lines += ["", "**Stacking** (sol-range only): a class-balanced multinomial logistic regression on the members' "
                       f"log-probabilities (clipped at {STACK_EPS:g}), fitted for each fold on the cached test "
@@ -406,7 +435,56 @@ def write_report(res: dict, run: dict, seeds, md_path: Path, command: str) -> No
                          + " / ".join(_pct(s["per_class"][c]) for c in CLASSES)
                          + f" | {_pct(mean['average'])} | {_pct(mean['minimum'])} |")
     lines += ["", "## Conclusion", "", conclusion(res, len(seeds))]
+    if "replication" in res:
+        lines += ["", f"## Replication: seeds {', '.join(map(str, REPLICATE_SEEDS))}", "",
+                  "The best row above is the best of about 40, so optimistic. Its replication: the plain CNN "
+                  "(`python scripts/screen_cnn_data.py --replicate`: the fold's training cells only, the ensemble "
+                  "page's recipe trained again here) and CNN +soil, each trained at three seeds the screen did not "
+                  f"use ({', '.join(map(str, REPLICATE_SEEDS))}), scored alone, with the HOG members, and pooled with "
+                  "the first three seeds (x6). `x3 seeds` without a range: seeds 0, 1, 2 (the plain CNN's from the "
+                  "ensemble page's cache). The confirmatory rows, fixed before these seeds were trained: CNN +soil "
+                  "x3 seeds (3-5) + SVM(hog) and CNN +soil x6 seeds + SVM(hog).", ""]
+        lines += table_lines(res["replication"], protos, len(seeds))
+        lines += ["", replication_conclusion(res["replication"])]
     md_path.write_text("\n".join(lines) + "\n")
+
+
+def table_lines(table: dict, protos, n_seeds: int) -> list[str]:
+    """A Markdown table of ``{row key: {protocol: summary}}``."""
+    head = "| method | " + " | ".join(f"{p} **average** | {p} minimum | {p} sand / bedrock / gravel" for p in protos) + " |"
+    lines = [head, "|---|" + "---|" * (3 * len(protos))]
+    for key, r in table.items():
+        cols = []
+        for p in protos:
+            s = r[p]
+            cols += [f"**{_pct(s['average'])}**", _pct(s["minimum"]), " / ".join(_pct(s["per_class"][c]) for c in CLASSES)]
+        lines.append(f"| {label(key, n_seeds)} | " + " | ".join(cols) + " |")
+    return lines
+
+
+#: The replication's confirmatory rows (fixed before its seeds were trained).
+CONFIRMATORY = ("cnn_soil_rep + svm_hog", "cnn_soil_x6 + svm_hog")
+
+
+def replication_conclusion(table: dict) -> str:
+    """Whether the confirmatory rows reach the target on the sol-range CV, and
+    how the fourth class compares with the plain CNN seed set for seed set."""
+    out = []
+    for key in CONFIRMATORY:
+        s = table[key].get("sol-range")
+        if s is None:
+            continue
+        hit = s["average"] >= TARGET_AVERAGE and s["minimum"] >= TARGET_MINIMUM
+        out.append(f"{label(key)}: {_pct(s['average'])} % (minimum {_pct(s['minimum'])} %), the target "
+                   f"{'reached' if hit else 'not reached'}.")
+    pairs = [("cnn_seeds", "cnn_soil_seeds"), ("cnn_plain_rep", "cnn_soil_rep"), ("cnn_plain_x6", "cnn_soil_x6")]
+    for proto in ("sol-range", "sol"):
+        gains = [table[soil][proto]["average"] - table[plain][proto]["average"]
+                 for plain, soil in pairs if proto in table[plain]]
+        if gains:
+            out.append(f"The fourth class against the plain CNN on the {proto} {'CV' if proto == 'sol-range' else 'split'}"
+                       f" (seeds 0-2, 3-5, all six): " + " / ".join(f"{100 * g:+.1f}" for g in gains) + " points.")
+    return " ".join(out)
 
 
 def main(argv=None) -> int:
@@ -414,8 +492,12 @@ def main(argv=None) -> int:
     ap.add_argument("--cells", default=str(ROOT.parent / "shared/data/mars/cells"),
                     help="the 50-px cell folder; its 100-px twin is the same path with '100' appended")
     ap.add_argument("--protocols", default="sol-range,sol", help="comma-separated: sol-range, sol")
-    ap.add_argument("--members", default=",".join(MEMBERS), help=f"comma-separated: {', '.join(MEMBERS)}")
-    ap.add_argument("--seeds", default=",".join(map(str, SEEDS)), help="seeds to train (the page needs all three)")
+    ap.add_argument("--members", default=None, help=f"comma-separated: {', '.join(MEMBERS)} (default: all)")
+    ap.add_argument("--seeds", default=None, help="seeds to train (default, and what the page needs: "
+                    f"{', '.join(map(str, SEEDS))}; with --replicate {', '.join(map(str, REPLICATE_SEEDS))})")
+    ap.add_argument("--replicate", action="store_true",
+                    help=f"train {' and '.join(REPLICATE_MEMBERS)} at the seeds {', '.join(map(str, REPLICATE_SEEDS))} "
+                         "(the page's replication section)")
     ap.add_argument("--ensemble-cache", default=str(ROOT / "runs/ensemble"),
                     help="the cache of scripts/eval_ensemble.py (read only)")
     ap.add_argument("--cache", default=str(ROOT / "runs/cnn_data"))
@@ -426,15 +508,20 @@ def main(argv=None) -> int:
     ap.add_argument("--report", action="store_true", help="only the page from the cache")
     args = ap.parse_args(argv)
     protocols = [p for p in args.protocols.split(",") if p]
-    members = [m for m in args.members.split(",") if m]
+    if args.replicate and (args.members is not None or args.quick):
+        ap.error("--replicate trains its own members: give it without --members and --quick")
+    members = [m for m in (args.members or ",".join(MEMBERS)).split(",") if m]
     if not protocols or any(p not in PROTOCOLS for p in protocols):
         ap.error(f"--protocols: expected some of {', '.join(PROTOCOLS)}, got {args.protocols!r}")
     if not members or any(m not in MEMBERS for m in members):
         ap.error(f"--members: expected some of {', '.join(MEMBERS)}, got {args.members!r}")
     try:
-        seeds = tuple(int(s) for s in args.seeds.split(",") if s)
+        seeds = tuple(int(s) for s in (args.seeds or ",".join(map(str, REPLICATE_SEEDS if args.replicate else SEEDS)))
+                      .split(",") if s)
     except ValueError:
         ap.error(f"--seeds: expected comma-separated integers, got {args.seeds!r}")
+    if args.replicate and not set(seeds) <= set(REPLICATE_SEEDS):
+        ap.error(f"--seeds: the replication's seeds are {', '.join(map(str, REPLICATE_SEEDS))}, got {args.seeds!r}")
     cache, out, ens_cache = Path(args.cache), Path(args.out), Path(args.ensemble_cache)
     epochs = None
     if args.quick:
@@ -454,7 +541,8 @@ def main(argv=None) -> int:
         run = json.loads((cache / "run.json").read_text())
     else:
         t0 = time.perf_counter()
-        run = compute(args, cache, ens_cache, protocols, members, seeds, epochs)
+        run = compute(args, cache, ens_cache, protocols, list(REPLICATE_MEMBERS) if args.replicate else members,
+                      seeds, epochs)
         old = json.loads((cache / "run.json").read_text()) if (cache / "run.json").exists() else {}
         for key in ("fits", "extra_cells", "protocols", "n_folds"):  # other processes' members, seeds, protocols stay
             run[key] = {**old.get(key, {}), **run[key]}
@@ -466,6 +554,10 @@ def main(argv=None) -> int:
         print(f"page not written: {e}", file=sys.stderr)
         return 0 if set(seeds) != set(page_seeds) else 1
     res = evaluate(data, members)
+    if not args.quick and load_replication(cache, data):
+        res["replication"] = {" + ".join(r): {p: pooled(folds, r) for p, folds in data.items()} for r in replication_rows()}
+    elif args.replicate:
+        print("replication section not written: its other seeds are not all cached yet", file=sys.stderr)
     command = "python scripts/screen_cnn_data.py" + (" --quick" if args.quick else "")
     shown = dict(run, protocols={p: run["protocols"][p] for p in protocols})  # the page's protocols only
     write_report(res, shown, page_seeds, out / "cnn_data_screen.md", command)

@@ -132,22 +132,71 @@ def test_bad_options_are_named(field, value, message):
 
 
 def test_weight_average_follows_the_weights_and_is_kept():
-    """ema: a decay near 0 averages nothing (the network of ema = 0, up to
-    rounding); a real decay keeps other weights, reproducibly, with and
-    without a validation split; the checkpoint records it."""
+    """ema: a decay near 0 averages nothing (without a validation split, the
+    network of ema = 0, up to rounding; with one, the averaged network is
+    validated with its own recomputed batch-norm statistics, the plain one
+    with its running ones, so the kept epochs may differ); a real decay
+    keeps other weights, reproducibly, with and without a validation split."""
     x, y = _stripes_vs_noise(8, seed=0)
     for val in (0.2, 0.0):
         kw = dict(epochs=3, width=4, seed=0, val_fraction=val)
         plain = CNNClassifier(**kw).fit(x, y)
-        near0 = CNNClassifier(ema=1e-12, **kw).fit(x, y)
-        for a, b in zip(plain.model_.parameters(), near0.model_.parameters()):
-            torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+        if val == 0.0:
+            near0 = CNNClassifier(ema=1e-12, **kw).fit(x, y)
+            for a, b in zip(plain.model_.parameters(), near0.model_.parameters()):
+                torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
         e1 = CNNClassifier(ema=0.5, **kw).fit(x, y)
         e2 = CNNClassifier(ema=0.5, **kw).fit(x, y)
         assert torch.equal(e1.predict_proba(x), e2.predict_proba(x))
         diff = max(float((a - b).detach().abs().max()) for a, b in zip(plain.model_.parameters(),
                                                                    e1.model_.parameters()))
         assert diff > 1e-4
+
+
+def test_weight_average_is_validated_as_it_is_returned():
+    """ema with a validation split: the averaged weights are validated with
+    batch-norm statistics recomputed for them, so the validation score kept
+    is the returned network's balanced accuracy on the validation cells.
+    Random labels keep the score off 1.0; with the trained network's running
+    statistics (the defect this guards) it stayed at 0.5 on all four seeds."""
+    from asas_torch.classify.cnn_training import _balanced_accuracy, _validation_split
+
+    g = torch.Generator().manual_seed(0)
+    x, y = torch.rand(80, 1, 24, 24, generator=g), torch.randint(0, 2, (80,), generator=g)
+    scores = []
+    for seed in range(4):
+        clf = CNNClassifier(ema=0.5, epochs=4, width=4, seed=seed, val_fraction=0.3).fit(x, y)
+        _, va = _validation_split(y, None, 0.3, seed)
+        va = torch.as_tensor(va)
+        assert clf.n_val_ == len(va)
+        assert clf.val_score_ == pytest.approx(_balanced_accuracy(clf.predict(x[va]), y[va], 2), abs=1e-12)
+        scores.append(clf.val_score_)
+    assert len(set(scores)) > 1  # not a constant prediction
+
+
+def test_batchnorm_recalibration_leaves_dropout_and_the_generator_alone():
+    """The batch-norm pass runs only the batch norms in training mode: the
+    statistics are the plain mean and the batches' mean unbiased variance
+    over the cells, and torch's generator, which the augmentation draws from, is not
+    advanced (dropout stays off)."""
+    from torch import nn
+
+    from asas_torch.classify.cnn_training import _recalibrate_batchnorm
+
+    torch.manual_seed(0)
+    model = nn.Sequential(nn.Conv2d(1, 3, 3), nn.BatchNorm2d(3), nn.Dropout(0.5), nn.Flatten(), nn.LazyLinear(2))
+    cells = torch.rand(10, 1, 8, 8)
+    model(cells)  # materialise the lazy layer
+    state = torch.get_rng_state()
+    _recalibrate_batchnorm(model, cells, batch_size=5)
+    assert torch.equal(torch.get_rng_state(), state)
+    assert not model.training
+    feats = model[0](cells)
+    bn = model[1]
+    torch.testing.assert_close(bn.running_mean, feats.mean(dim=(0, 2, 3)), rtol=1e-5, atol=1e-6)
+    # two batches of 5: the running variance is the mean of the batches' unbiased variances
+    per_batch = torch.stack([f.transpose(0, 1).reshape(3, -1).var(dim=1) for f in feats.split(5)])
+    torch.testing.assert_close(bn.running_var, per_batch.mean(0), rtol=1e-5, atol=1e-6)
 
 
 def test_label_smoothing_changes_training_and_strong_photometric_stays_in_range():

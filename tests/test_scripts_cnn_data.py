@@ -208,3 +208,55 @@ def test_compute_trains_each_member_fold_and_seed_once(cd, mars_root, tmp_path, 
     np.save(ens / "labels.npy", np.asarray(main.labels)[te][::-1])
     with pytest.raises(SystemExit, match="not those of sol fold 0"):
         cd.compute(args, cache, tmp_path / "ens", ["sol"], ["cnn_soil"], (0,), None)
+
+
+def test_replication_section_from_hand_made_caches(cd, tmp_path):
+    ens, cache = _hand_made_caches(cd, tmp_path)
+    onehot = np.eye(3, dtype=np.float32)
+    out = tmp_path / "out"
+    args = ["--report", "--protocols", "sol-range", "--folds", "2", "--ensemble-cache", str(ens), "--cache", str(cache),
+            "--out", str(out)]
+    for i in range(2):
+        y = np.load(ens / "sol-range" / f"fold{i}" / "labels.npy")
+        for m in cd.REPLICATE_MEMBERS:
+            for s in cd.REPLICATE_SEEDS:
+                for tta in (False, True):
+                    # the plain CNN calls everything bedrock; CNN +soil: seed 3 gravel, seeds 4 and 5 right
+                    p = onehot[np.ones_like(y)] if m == "cnn_plain" else onehot[np.full_like(y, 2) if s == 3 else y]
+                    if (i, m, s, tta) != (1, "cnn_soil", 5, True):  # one file left out first
+                        np.savez(cache / "sol-range" / f"fold{i}" / f"{cd.ee.member_file(m, tta, s)}.npz", proba=p)
+    assert cd.main(args) == 0
+    assert "replication" not in json.loads((out / "cnn_data_screen.json").read_text())
+    assert "## Replication" not in (out / "cnn_data_screen.md").read_text()
+    y1 = np.load(ens / "sol-range" / "fold1" / "labels.npy")
+    np.savez(cache / "sol-range" / "fold1" / "cnn_soil_tta_seed5.npz", proba=onehot[y1])
+    assert cd.main(args) == 0
+    rep = json.loads((out / "cnn_data_screen.json").read_text())["replication"]
+    assert len(rep) == len(cd.replication_rows()) == 36
+    assert rep["cnn_plain_rep"]["sol-range"]["per_class"] == {"sand": 0.0, "bedrock": 1.0, "gravel": 0.0}
+    assert rep["cnn_soil_rep_tta"]["sol-range"]["average"] == 1.0
+    # x6: the reference seed set (0.7 on the truth + 0.1) and all-bedrock, averaged: 0.45 / 0.55 -> bedrock
+    assert rep["cnn_plain_x6"]["sol-range"]["per_class"]["bedrock"] == 1.0
+    assert rep["cnn_plain_x6 + svm_hog"]["sol-range"]["average"] == 1.0
+    page = (out / "cnn_data_screen.md").read_text()
+    assert "## Replication: seeds 3, 4, 5" in page
+    assert "| CNN x3 seeds (3-5) | **33.3** | 0.0 | 0.0 / 100.0 / 0.0 |" in page
+    assert "| CNN +soil x6 seeds + SVM(hog) | **100.0** |" in page
+    assert ("CNN +soil x3 seeds (3-5) + SVM(hog): 100.0 % (minimum 100.0 %), the target reached. "
+            "CNN +soil x6 seeds + SVM(hog): 100.0 % (minimum 100.0 %), the target reached.") in page
+    # soil against plain: seeds 0-2 both 100; 3-5: 100 against 33.3; all six: 100 against 33.3
+    assert "(seeds 0-2, 3-5, all six): +0.0 / +66.7 / +66.7 points." in page
+    fold = {"probas": {"cnn_seeds": onehot[[0, 1]], "cnn_seeds_tta": onehot[[0, 1]],
+                       "cnn_soil_seeds": onehot[[2, 2]], "cnn_soil_seeds_tta": onehot[[2, 2]]}}
+    data = {"sol-range": [fold]}
+    assert not cd.load_replication(tmp_path / "nothing", data) and set(fold["probas"]) == {
+        "cnn_seeds", "cnn_seeds_tta", "cnn_soil_seeds", "cnn_soil_seeds_tta"}
+
+
+def test_replicate_flag_checks(cd, capsys):
+    for argv in (["--replicate", "--members", "cnn_soil"], ["--replicate", "--quick"], ["--replicate", "--seeds", "0"]):
+        with pytest.raises(SystemExit) as e:
+            cd.main(argv)
+        assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "--replicate trains its own members" in err and "the replication's seeds are 3, 4, 5" in err

@@ -115,7 +115,9 @@ class CNNClassifier(ClassifierMixin, BaseEstimator):
         ema: the per-step decay of an exponential moving average of the
             weights (Polyak averaging; 0.98 weighs about the last 50
             steps): validation, the kept best epoch and the returned
-            network use the averaged weights; 0: off (the default).
+            network use the averaged weights, their batch-norm statistics
+            recomputed over the training cells before each validation (as
+            for the returned network); 0: off (the default).
 
     Example:
         >>> cells = torch.rand(64, 1, 32, 32); labels = torch.arange(64) % 2

@@ -1,7 +1,8 @@
 """The CNN baseline's training loop (Lightning): a validation split grouped
 by sol or source image, class-balanced cross-entropy, AdamW with a plateau
 (or cosine) schedule, early stopping on the validation balanced accuracy
-(of a moving average of the weights with ``ema``), and batch-norm
+(of a moving average of the weights with ``ema``, its batch-norm
+statistics recomputed before each validation), and batch-norm
 statistics recomputed with the final weights. Seeds fix initialisation,
 shuffling, the split and every augmentation draw, so a CPU training is
 reproducible bit for bit."""
@@ -62,7 +63,8 @@ def _balanced_accuracy(pred: torch.Tensor, y: torch.Tensor, n_classes: int) -> f
 
 def _lightning_module(model: TerrainCNN, augment: nn.Module, class_weight: torch.Tensor, lr: float,
                       weight_decay: float, n_classes: int, lr_patience: int, epochs: int, validate: bool,
-                      label_smoothing: float = 0.0, mixup: float = 0.0, seed: int = 0, ema: float = 0.0):
+                      label_smoothing: float = 0.0, mixup: float = 0.0, seed: int = 0, ema: float = 0.0,
+                      bn_cells: torch.Tensor | None = None, batch_size: int = 64):
     import lightning as L
 
     class LitTerrainCNN(L.LightningModule):
@@ -88,8 +90,15 @@ def _lightning_module(model: TerrainCNN, augment: nn.Module, class_weight: torch
             with torch.no_grad():
                 for a, p in zip(self.averaged.parameters(), self.model.parameters()):
                     a.lerp_(p, 1.0 - ema)
-                for a, b in zip(self.averaged.buffers(), self.model.buffers()):
-                    a.copy_(b)  # batch-norm statistics: recomputed for the kept weights at the end
+
+        def on_validation_epoch_start(self):
+            # The averaged weights are not the trained ones, so the trained
+            # network's running batch-norm statistics do not fit them: they
+            # are recomputed over the training cells first, as for the
+            # returned network (Izmailov et al. 2018, SWA's update of the
+            # batch norms). The kept state is then the network returned.
+            if self.averaged is not None and bn_cells is not None:
+                _recalibrate_batchnorm(self.averaged, bn_cells, batch_size)
 
         @property
         def evaluated(self) -> nn.Module:
@@ -151,15 +160,19 @@ def _recalibrate_batchnorm(model: nn.Module, cells: torch.Tensor, batch_size: in
     average over the training cells, with the final weights. The running
     averages of training (momentum 0.1) lag the weights and, after a short
     training, still hold much of their initial values: on 120 synthetic cells
-    and 3 epochs that alone cost 34 points (0.57 against 0.91 accuracy)."""
+    and 3 epochs that alone cost 34 points (0.57 against 0.91 accuracy).
+    Only the batch norms run in training mode: dropout stays off and draws
+    nothing from torch's generator, which the augmentation of a training
+    still under way draws from."""
     bns = [m for m in model.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
     if not bns or not len(cells):
         return
     saved = [m.momentum for m in bns]
+    model.eval()
     for m in bns:
         m.reset_running_stats()
         m.momentum = None  # cumulative average over the batches below
-    model.train()
+        m.train()
     for chunk in cells.split(max(batch_size, 2)):
         if len(chunk) > 1:
             model(chunk)
@@ -211,7 +224,7 @@ def train_network(cells: torch.Tensor, labels: torch.Tensor, n_classes: int, gro
     model = ARCHITECTURES[arch](n_classes, float(x_tr.mean()), std, width=width, dropout=dropout,
                                 input_norm=input_norm)
     lit = _lightning_module(model, aug, weight, lr, weight_decay, n_classes, lr_patience, epochs, bool(len(va)),
-                            label_smoothing, mixup, seed, ema)
+                            label_smoothing, mixup, seed, ema, bn_cells=x_tr, batch_size=batch_size)
     loader = torch.utils.data.DataLoader(
         torch.utils.data.TensorDataset(x_tr, y_tr), batch_size=batch_size, shuffle=True,
         generator=torch.Generator().manual_seed(seed),
