@@ -34,6 +34,14 @@ members' log-probabilities, trained on the cached test predictions of the
 *other* sol-range folds (out-of-fold predictions, the usual way to train a
 combiner without the test cells) and applied to the held-out fold.
 
+**The replication** (``--replicate``): the best row of the screen, CNN +soil
+x3 seeds + SVM(hog), is the best of about 40 rows. The plain CNN
+(``cnn_plain``: the fold's training cells only, the ensemble page's ``cnn``
+trained again) and ``cnn_soil`` are trained at three more seeds
+(``REPLICATE_SEEDS``) and scored alone, with the HOG members, and pooled
+with the first three seeds; the confirmatory rows (``CONFIRMATORY``) were
+fixed before those seeds were trained.
+
 Protocols: those of ``scripts/eval_ensemble.py`` (the same folds of the
 same cells; the cached labels are checked against the folds):
 ``sol-range`` (the 5 folds of ``asas eval --folds 5 --group-by sol-range``)
@@ -43,6 +51,7 @@ Usage:
     python scripts/eval_ensemble.py                  # first: the cached members in runs/ensemble/
     python scripts/screen_cnn_data.py                # train what is not cached, write the page (~55 min, 1 core)
     python scripts/screen_cnn_data.py --seeds 1      # one seed only (runs can go in separate processes)
+    python scripts/screen_cnn_data.py --replicate    # the replication: the plain CNN and CNN +soil at seeds 3-5
     python scripts/screen_cnn_data.py --report       # the page from the cache only
     python scripts/screen_cnn_data.py --quick        # 1 member, 2 epochs, the first fold: runs/cnn_data/quick
 
