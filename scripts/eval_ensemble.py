@@ -68,6 +68,8 @@ from asas_torch.machine import cpu_name  # noqa: E402
 
 CLASSES = cnn_variants.CLASSES
 PROTOCOLS = ("sol-range", "sol")
+#: Folds of each protocol (:func:`folds`).
+N_FOLDS = {"sol-range": 5, "sol": 1}
 DESCRIPTORS = {"hog": {"name": "hog"}, "hog_textons": {"name": "fused", "parts": ["hog", "textons"]},
                "gist": {"name": "gist"}, "textons": {"name": "textons"},
                "hog_gist_textons": {"name": "fused", "parts": ["hog", "gist", "textons"]}}
@@ -147,7 +149,7 @@ def folds(cells: LabelledCells, protocol: str):
     if protocol == "sol":
         tr, te, cut = sol_split(cells.sols, cells.labels)
         return [(tr, te)], f"train sols < {cut} ({len(tr)} cells), test sols >= {cut} ({len(te)} cells)"
-    pairs, ranges = sol_range_folds(cells.sols, 5)
+    pairs, ranges = sol_range_folds(cells.sols, N_FOLDS["sol-range"])
     return pairs, "test sol ranges " + ", ".join(f"{a}-{b}" for a, b in ranges)
 
 

@@ -87,7 +87,7 @@ from asas_torch.machine import cpu_name  # noqa: E402
 
 CLASSES = ee.CLASSES
 PROTOCOLS = ee.PROTOCOLS
-N_FOLDS = {"sol-range": 5, "sol": 1}
+N_FOLDS = ee.N_FOLDS
 SEEDS = ee.CNN_SEEDS
 #: member -> (extra classes trained and dropped at test time, whether the 100-px quadrants join).
 MEMBERS = {"cnn_soil": (("soil",), False), "cnn_soil_bigrock": (("soil", "big_rock"), False),
@@ -97,6 +97,10 @@ MEMBERS = {"cnn_soil": (("soil",), False), "cnn_soil_bigrock": (("soil", "big_ro
 REPLICATE_SEEDS = (3, 4, 5)
 REPLICATE_MEMBERS = {"cnn_soil": MEMBERS["cnn_soil"], "cnn_plain": ((), False)}
 TRAINED = {**MEMBERS, **REPLICATE_MEMBERS}
+REPLICATE_LABEL = f" x{len(REPLICATE_SEEDS)} seeds ({REPLICATE_SEEDS[0]}-{REPLICATE_SEEDS[-1]})"
+#: ``_x6``: the screen's seeds and the replication's, pooled (as many of each).
+POOLED_LABEL = f" x{len(SEEDS) + len(REPLICATE_SEEDS)} seeds"
+assert len(SEEDS) == len(REPLICATE_SEEDS)
 LABELS = {"cnn_soil": "CNN +soil", "cnn_soil_bigrock": "CNN +soil+big_rock", "cnn_quadrants": "CNN +quadrants",
           "cnn_plain": "CNN", **ee.LABELS}
 #: Cached members of scripts/eval_ensemble.py scored beside the new ones.
@@ -299,13 +303,14 @@ def load(cache: Path, ens_cache: Path, n_folds: dict, members, seeds) -> dict:
     return data
 
 
-def load_replication(cache: Path, data: dict, seeds=REPLICATE_SEEDS) -> bool:
+def load_replication(cache: Path, data: dict) -> bool:
     """Add the replication's members to ``data`` (from :func:`load`): per fold
-    ``<member>_rep`` (the mean over ``seeds``) and ``<member>_x6`` (with the
-    three seeds of the screen: for ``cnn_plain`` the ensemble page's
-    ``cnn_seeds``), with and without TTA. False (``data`` unchanged) when a
-    file of it is missing."""
-    paths = {(proto, i, m, tta): [cache / proto / f"fold{i}" / f"{ee.member_file(m, tta, s)}.npz" for s in seeds]
+    ``<member>_rep`` (the mean over ``REPLICATE_SEEDS``) and ``<member>_x6``
+    (the mean over those and ``SEEDS``, the screen's: for ``cnn_plain`` the
+    ensemble page's ``cnn_seeds``), with and without TTA. False (``data``
+    unchanged) when a file of it is missing."""
+    paths = {(proto, i, m, tta): [cache / proto / f"fold{i}" / f"{ee.member_file(m, tta, s)}.npz"
+                                  for s in REPLICATE_SEEDS]
              for proto, folds in data.items() for i in range(len(folds))
              for m in REPLICATE_MEMBERS for tta in (False, True)}
     if not all(p.exists() for ps in paths.values() for p in ps):
@@ -314,7 +319,7 @@ def load_replication(cache: Path, data: dict, seeds=REPLICATE_SEEDS) -> bool:
         probas, suffix = data[proto][i]["probas"], "_tta" if tta else ""
         first = probas["cnn_seeds" + suffix] if m == "cnn_plain" else probas[m + "_seeds" + suffix]
         probas[m + "_rep" + suffix] = np.mean([np.load(p)["proba"] for p in ps], axis=0)
-        probas[m + "_x6" + suffix] = (first + probas[m + "_rep" + suffix]) / 2
+        probas[m + "_x6" + suffix] = (first + probas[m + "_rep" + suffix]) / 2  # equal seed counts
     return True
 
 
@@ -375,7 +380,7 @@ _pct = ee._pct
 def label(key: str, n_seeds: int = len(SEEDS)) -> str:
     def one(m):
         tta, base = m.endswith("_tta"), m.removesuffix("_tta")
-        for suffix, text in (("_seeds", f" x{n_seeds} seeds"), ("_rep", " x3 seeds (3-5)"), ("_x6", " x6 seeds")):
+        for suffix, text in (("_seeds", f" x{n_seeds} seeds"), ("_rep", REPLICATE_LABEL), ("_x6", POOLED_LABEL)):
             if base.endswith(suffix) and base.removesuffix(suffix) in TRAINED:
                 return LABELS[base.removesuffix(suffix)] + text + (" TTA" if tta else "")
         if base in TRAINED:

@@ -76,7 +76,7 @@ from asas_torch.machine import cpu_name  # noqa: E402
 
 CLASSES = ee.CLASSES
 PROTOCOLS = ee.PROTOCOLS
-N_FOLDS = {"sol-range": 5, "sol": 1}
+N_FOLDS = ee.N_FOLDS
 #: ``(P, R)``: sampling points and radius of each LBP operator.
 RADII = ((8, 1), (16, 2), (24, 3))
 VAR_BINS = 16

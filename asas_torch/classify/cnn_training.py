@@ -63,8 +63,8 @@ def _balanced_accuracy(pred: torch.Tensor, y: torch.Tensor, n_classes: int) -> f
 
 def _lightning_module(model: TerrainCNN, augment: nn.Module, class_weight: torch.Tensor, lr: float,
                       weight_decay: float, n_classes: int, lr_patience: int, epochs: int, validate: bool,
-                      label_smoothing: float = 0.0, mixup: float = 0.0, seed: int = 0, ema: float = 0.0,
-                      bn_cells: torch.Tensor | None = None, batch_size: int = 64):
+                      label_smoothing: float, mixup: float, seed: int, ema: float, *, bn_cells: torch.Tensor,
+                      batch_size: int):
     import lightning as L
 
     class LitTerrainCNN(L.LightningModule):
@@ -97,7 +97,7 @@ def _lightning_module(model: TerrainCNN, augment: nn.Module, class_weight: torch
             # are recomputed over the training cells first, as for the
             # returned network (Izmailov et al. 2018, SWA's update of the
             # batch norms). The kept state is then the network returned.
-            if self.averaged is not None and bn_cells is not None:
+            if self.averaged is not None:
                 _recalibrate_batchnorm(self.averaged, bn_cells, batch_size)
 
         @property
